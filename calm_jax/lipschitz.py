@@ -1,0 +1,191 @@
+"""Lipschitz constants of m in {L_f h, L_g h, h} per obstacle (alpha o h = gamma h scales the
+third by gamma at run time).
+
+* :func:`global_constants`: one constant per obstacle and quantity over the safe part of the
+  workspace (R0, R1), from pairs sampled with vmap.
+* :func:`build_tables`: per-cell sorted slope sets (eq. 10) so that the percentile (eq. 11) can be
+  read at ANY beta at run time (beta is data).
+* :func:`envelope`: the runtime envelope (eq. 12-13) over the cells meeting the box that covers
+  B(x_hat, eps) and the two-step reachable set, as a static-size window with a mask.
+
+Sampled pairs give a LOWER estimate of a Lipschitz constant. With ``certified=True`` (default)
+the largest order statistic of every slope set (beta = 100) and the global constants are raised
+to the exact supremum of ||Dm|| over cell-or-workspace intersected with the safe set, known in
+closed form for circular barriers: L(L_f h) = 0, L(h) = 1, L(L_g h) = 1 / max(R_k, dist(c_k, cell)).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from calm_jax.barrier import circle_barrier, lie_derivatives
+from calm_jax.world import World
+
+N_QUANTITIES = 3  # L_f h, L_g h, h (alpha o h = gamma * h)
+
+
+@dataclasses.dataclass(frozen=True)
+class LipschitzTables:
+    """Per-world Lipschitz data.
+
+    global_L (K, 3): global constants (R0, R1). slopes (nx, ny, K, 3, N): per-cell slope sets
+    sorted ascending along the last axis (R2). origin (2,), cell (): the grid's lower corner
+    and cell size.
+    """
+
+    global_L: jax.Array
+    slopes: jax.Array
+    origin: jax.Array
+    cell: jax.Array
+
+
+jax.tree_util.register_dataclass(
+    LipschitzTables,
+    data_fields=[f.name for f in dataclasses.fields(LipschitzTables)],
+    meta_fields=[],
+)
+
+
+def _project_safe(z, center, radius_b):
+    """Radial projection of z onto the closed safe set ||z - c|| >= R of one obstacle."""
+    d = z - center
+    n = jnp.sqrt(jnp.sum(d**2) + 1e-30)
+    return center + d * jnp.maximum(n, radius_b) / n
+
+
+def _quantities(z, center, radius):
+    """m(z) = (L_f h, L_g h, h) flattened to (4,) for one obstacle."""
+    h, lfh, lgh = lie_derivatives(lambda p: circle_barrier(p, center, radius), z)
+    return jnp.concatenate([lfh[None], lgh, h[None]])
+
+
+def pair_slopes(z1, z2, center, radius, radius_b):
+    """Finite-difference slopes (eq. 10) of the three quantities between two points of the
+    safe set (both projected onto it first); -> (3,)."""
+    z1 = _project_safe(z1, center, radius_b)
+    z2 = _project_safe(z2, center, radius_b)
+    m1, m2 = _quantities(z1, center, radius), _quantities(z2, center, radius)
+    dist = jnp.linalg.norm(z1 - z2)
+    diff = jnp.stack([jnp.abs(m1[0] - m2[0]), jnp.linalg.norm(m1[1:3] - m2[1:3]),
+                      jnp.abs(m1[3] - m2[3])])
+    return jnp.where(dist > 1e-9, diff / jnp.maximum(dist, 1e-9), 0.0)
+
+
+def _analytic_sup(dist_to_center, radius_b):
+    """Exact sup of ||Dm|| for a circular barrier over points at distance >= dist; -> (3,)."""
+    return jnp.stack([jnp.zeros_like(dist_to_center),
+                      1.0 / jnp.maximum(dist_to_center, radius_b),
+                      jnp.ones_like(dist_to_center)])
+
+
+def global_constants(key, world: World, n_pairs: int = 20000, *, certified: bool = True):
+    """Global constants over the safe workspace (R0, R1); -> (K, 3).
+
+    Pairs: z1 uniform in the workspace, z2 = z1 + a short random step (<= 0.25 m), both
+    projected onto each obstacle's safe set; the constant is the largest slope (vmap over pairs).
+    """
+    k1, k2 = jax.random.split(key)
+    z1 = jax.random.uniform(k1, (n_pairs, 2), minval=world.lo, maxval=world.hi)
+    z2 = z1 + jax.random.uniform(k2, (n_pairs, 2), minval=-0.25, maxval=0.25)
+    radius_b = world.barrier_radii
+
+    def per_obstacle(c, r, rb):
+        s = jax.vmap(lambda a, b: pair_slopes(a, b, c, r, rb))(z1, z2)
+        return jnp.max(s, axis=0)
+
+    L = jax.vmap(per_obstacle)(world.centers, world.radii, radius_b)
+    if certified:
+        L = jnp.maximum(L, _analytic_sup(radius_b, radius_b).T)
+    return jnp.where(world.obstacle_mask[:, None], L, 0.0)
+
+
+def grid_shape(world: World, cell: float) -> tuple[int, int]:
+    """Number of cells (nx, ny) covering the workspace (host-side, static)."""
+    span = jax.device_get(world.hi - world.lo)
+    return tuple(int(max(1, -(-float(s) // cell))) for s in span)
+
+
+def build_tables(key, world: World, cell: float = 0.5, n_pairs: int = 64, *,
+                 n_global_pairs: int = 20000, certified: bool = True) -> LipschitzTables:
+    """Per-cell sorted slope sets (eq. 10-11) and global constants for one world.
+
+    Each cell draws n_pairs pairs uniformly inside the cell (deterministic for a given key);
+    slopes are computed with vmap over cells, pairs and obstacles. Shapes: see LipschitzTables.
+    """
+    nx, ny = grid_shape(world, cell)
+    kg, kp = jax.random.split(key)
+    ix, iy = jnp.meshgrid(jnp.arange(nx), jnp.arange(ny), indexing="ij")
+    corners = world.lo + cell * jnp.stack([ix, iy], -1).astype(world.lo.dtype)  # (nx, ny, 2)
+    u = jax.random.uniform(kp, (nx, ny, n_pairs, 2, 2), dtype=world.lo.dtype)
+    pts = corners[:, :, None, None, :] + cell * u  # (nx, ny, N, 2 points, 2)
+    radius_b = world.barrier_radii
+
+    def cell_obstacle(p, corner, c, r, rb):
+        s = jax.vmap(lambda q: pair_slopes(q[0], q[1], c, r, rb))(p)  # (N, 3)
+        s = jnp.sort(s, axis=0)
+        if certified:
+            nearest = jnp.clip(c, corner, corner + cell)
+            sup = _analytic_sup(jnp.linalg.norm(c - nearest), rb)
+            s = s.at[-1].set(jnp.maximum(s[-1], sup))
+        return s.T  # (3, N)
+
+    per_cell = jax.vmap(jax.vmap(cell_obstacle, (None, None, 0, 0, 0)), (0, 0, None, None, None))
+    per_grid = jax.jit(jax.vmap(per_cell, (0, 0, None, None, None)))
+    slopes = per_grid(pts, corners, world.centers, world.radii, radius_b)
+    slopes = jnp.where(world.obstacle_mask[None, None, :, None, None], slopes, 0.0)
+    return LipschitzTables(
+        global_L=global_constants(kg, world, n_global_pairs, certified=certified),
+        slopes=slopes, origin=world.lo, cell=jnp.asarray(cell, dtype=world.lo.dtype),
+    )
+
+
+def window_size(cell: float, max_half_width: float) -> int:
+    """Static window (cells per axis) that always covers a box of the given half-width."""
+    return int(-(-2 * max_half_width // cell)) + 1
+
+
+def stack_tables(tables) -> LipschitzTables:
+    """Stack per-world tables (equal shapes) along a leading world axis."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *tables)
+
+
+def active_window(origin, cell, n_cells, x_hat, half_width, window: int):
+    """Window start (2,) int and mask (W, W) of the cells meeting the box x_hat +/- half_width
+    (eq. 12), plus a flag that the window covers the whole box (Prop. 2 coverage)."""
+    n = jnp.asarray(n_cells)
+    lo_box, hi_box = x_hat - half_width, x_hat + half_width
+    first = jnp.floor((lo_box - origin) / cell).astype(jnp.int32)
+    last = jnp.floor((hi_box - origin) / cell).astype(jnp.int32)
+    start = jnp.clip(first, 0, n - window)
+    idx = start[:, None] + jnp.arange(window)[None, :]  # (2, W)
+    meets = (idx >= first[:, None]) & (idx <= last[:, None])
+    covered = jnp.all((first >= 0) & (last <= n - 1) & (last - start < window))
+    return start, meets[0][:, None] & meets[1][None, :], covered
+
+
+def envelope(tables: LipschitzTables, world_index, x_hat, half_width, beta, window: int):
+    """Runtime envelope L~_m(beta, t) (eq. 13) per obstacle; -> ((K, 3), covered ()).
+
+    ``tables`` are stacked over worlds (leading axis); ``world_index`` () picks one by a
+    dynamic slice, so a batch over worlds never copies a table. The beta-percentile of each
+    active cell's slope set is read by linear interpolation between order statistics (numpy's
+    'linear' method), so it is exact for any beta in (0, 100] and
+    monotone in beta (eq. 15); the envelope is its max over active cells.
+    """
+    n_pairs = tables.slopes.shape[-1]
+    start, mask, covered = active_window(
+        tables.origin[world_index], tables.cell[world_index], tables.slopes.shape[1:3],
+        x_hat, half_width, window)
+    pos = jnp.clip(beta, 0.0, 100.0) / 100.0 * (n_pairs - 1)
+    i0 = jnp.clip(jnp.floor(pos).astype(jnp.int32), 0, max(n_pairs - 2, 0))
+    frac = pos - i0
+    k = tables.slopes.shape[3]
+    sl = jax.lax.dynamic_slice(
+        tables.slopes, (world_index, start[0], start[1], 0, 0, i0),
+        (1, window, window, k, N_QUANTITIES, min(2, n_pairs)))[0]
+    pct = sl[..., 0] + frac * (sl[..., -1] - sl[..., 0])  # (W, W, K, 3)
+    env = jnp.max(jnp.where(mask[:, :, None, None], pct, 0.0), axis=(0, 1))
+    return env, covered

@@ -1,0 +1,47 @@
+"""The paper's metrics: minimal opening w_min (eq. 22), effective clearance c_eff (eq. 21) and
+the per-run summary of the running reductions kept by the rollout."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from calm_jax.world import D_ROBOT, World
+
+
+def _chords(p, c1, r1, c2, r2):
+    v = c2 - c1
+    vh = v / jnp.maximum(jnp.linalg.norm(v), 1e-12)
+
+    def interval(c, r):
+        d = c - p
+        t = vh @ d
+        perp = d - t * vh
+        return t, jnp.sqrt(jnp.maximum(r**2 - perp @ perp, 0.0))
+
+    return interval(c1, r1), interval(c2, r2)
+
+
+def min_opening(p, c1, r1, c2, r2):
+    """w_min of eq. (22): the opening between two circles along the line through p parallel to
+    c2 - c1; p, c1, c2 (2,), r1, r2 () -> ()."""
+    (t1, s1), (t2, s2) = _chords(p, c1, r1, c2, r2)
+    w1 = (t1 - s1) - (t2 + s2)
+    w2 = (t2 - s2) - (t1 + s1)
+    return jnp.maximum(0.0, jnp.maximum(w1, w2))
+
+
+def closest_pair_opening(p, world: World, h):
+    """(w_min at p between the two obstacles with the smallest h, whether p lies in that
+    opening: the line meets both circles and p is between them); h (K,) true barriers."""
+    _, idx = jax.lax.top_k(-h, 2)
+    c1, c2 = world.centers[idx[0]], world.centers[idx[1]]
+    r1, r2 = world.radii[idx[0]], world.radii[idx[1]]
+    (t1, s1), (t2, s2) = _chords(p, c1, r1, c2, r2)
+    between = (t1 * t2 < 0) & (s1 > 0) & (s2 > 0)
+    return min_opening(p, c1, r1, c2, r2), between
+
+
+def effective_clearance(w_min):
+    """c_eff = w_min - d_robot (eq. 21)."""
+    return w_min - D_ROBOT

@@ -1,0 +1,248 @@
+"""One control step (perceive -> nominal -> margin -> filter -> integrate -> record), a
+``lax.scan`` over the horizon and ``jit(vmap(...))`` over a batch of runs.
+
+Everything a sweep varies (robot variant, noise, gamma, supervisor, seed, world index) is an
+array leaf of :class:`RunParams`; only shapes and a few switches in :class:`Static` change the
+compiled program. Worlds and their Lipschitz tables are stacked (W, ...) and each run picks its
+own by ``world_index``, so runs in different worlds share one compiled call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from calm_jax import supervisor as sup
+from calm_jax.barrier import barrier_terms
+from calm_jax.filter import safety_filter
+from calm_jax.lipschitz import LipschitzTables, envelope
+from calm_jax.margin import constraint_rows, margin_coefficients, robust_barrier, safety_margin
+from calm_jax.metrics import closest_pair_opening, effective_clearance, min_opening
+from calm_jax.perception import Perception, eps_hat, estimate
+from calm_jax.planner import nominal_control, route_length, route_progress
+from calm_jax.world import World
+
+R0, R1, R2 = 0, 1, 2
+ROBOTS = {"r0": R0, "r1": R1, "r2": R2}
+
+# status bits of a run (metrics "status")
+STATUS_REACHED, STATUS_DEADLOCK, STATUS_COLLIDED = 1, 2, 4
+STATUS_INFEASIBLE, STATUS_NONFINITE, STATUS_UNCOVERED = 8, 16, 32
+
+
+@dataclasses.dataclass(frozen=True)
+class RunParams:
+    """Per-run parameters (all array leaves; batch them with a leading axis).
+
+    variant () int32: R0, R1 or R2. seed () int32: the run's key is fold_in(key(0), seed).
+    world_index () int32 into the stacked worlds. gamma (): alpha(h) = gamma h. eps_scale ():
+    multiplies the error radius (>= 1 keeps P1). gain (): nominal controller gain.
+    """
+
+    variant: jax.Array
+    seed: jax.Array
+    world_index: jax.Array
+    gamma: jax.Array
+    eps_scale: jax.Array
+    gain: jax.Array
+    perception: Perception
+    supervisor: sup.SupervisorParams
+
+
+@dataclasses.dataclass(frozen=True)
+class Static:
+    """What changes the compiled program: horizon and sizes (hashable)."""
+
+    n_steps: int = 3000
+    dt: float = 0.02
+    top_k: int = 4
+    window: int = 4
+    deadlock_steps: int = 250
+    deadlock_progress: float = 0.05
+    goal_tolerance: float = 0.25
+    record: bool = False
+
+
+jax.tree_util.register_dataclass(
+    RunParams, data_fields=[f.name for f in dataclasses.fields(RunParams)], meta_fields=[])
+
+
+class Carry(NamedTuple):
+    x: jax.Array
+    sup: sup.SupervisorState
+    done: jax.Array
+    status: jax.Array
+    s_best: jax.Array
+    t_best: jax.Array
+    stuck: jax.Array
+    n_steps: jax.Array
+    min_true_h: jax.Array
+    n_active: jax.Array
+    sum_intervention: jax.Array
+    n_infeasible: jax.Array
+    n_p1: jax.Array
+    n_switches: jax.Array
+    sum_beta: jax.Array
+    min_traversed: jax.Array
+    t_goal: jax.Array
+    sum_margin: jax.Array
+
+
+def _int(flag):
+    return flag.astype(jnp.int32)
+
+
+def _pick(tree, i):
+    return jax.tree.map(lambda a: a[i], tree)
+
+
+def init_carry(world: World, p: RunParams) -> Carry:
+    dt = world.start.dtype
+    z = jnp.zeros((), dt)
+    i0 = jnp.zeros((), jnp.int32)
+    return Carry(
+        x=world.start, sup=sup.init_state(p.supervisor, dt), done=jnp.zeros((), bool),
+        status=i0, s_best=z, t_best=i0, stuck=world.start, n_steps=i0,
+        min_true_h=jnp.asarray(jnp.inf, dt), n_active=i0, sum_intervention=z, n_infeasible=i0,
+        n_p1=i0, n_switches=i0, sum_beta=z, min_traversed=jnp.asarray(jnp.inf, dt), t_goal=z,
+        sum_margin=z)
+
+
+def control(key, x, level, world: World, tables: LipschitzTables, p: RunParams, st: Static):
+    """Perceive, plan, build the margin and filter at true state x; -> dict of this step.
+
+    ``world`` is this run's world; ``tables`` are stacked over worlds."""
+    perc = p.perception
+    x_hat, sigma_true = estimate(key, x, world, perc)
+    e_hat = eps_hat(x_hat, world, perc)
+    is_r2 = p.variant == R2
+    eps = jnp.where(p.variant == R0, perc.eps_max, e_hat) * p.eps_scale
+    top = p.supervisor.betas.shape[-1] - 1
+    level = jnp.where(is_r2, level, top)
+    beta = jnp.where(is_r2, p.supervisor.betas[level], 100.0)
+    v_max = p.supervisor.v_maxs[level]
+    env, covered = envelope(tables, p.world_index, x_hat, eps + 2 * st.dt * v_max, beta,
+                            st.window)
+    L = jnp.where(is_r2, env, tables.global_L[p.world_index])
+    h, lfh, lgh = barrier_terms(x_hat, world)
+    a, b = margin_coefficients(L, eps, p.gamma)
+    G, c = constraint_rows(h, lfh, lgh, a, p.gamma)
+    u_nom = nominal_control(x_hat, world.route, v_max, p.gain)
+    res = safety_filter(u_nom, G, c, v_max, b, mask=world.obstacle_mask, top_k=st.top_k)
+    h_hat = jnp.min(robust_barrier(h, a, p.gamma))
+    margin = safety_margin(a, b, res.u)[jnp.argmin(h)]
+    return dict(x_hat=x_hat, sigma_true=sigma_true, sigma_star=e_hat / perc.confidence,
+                eps=eps, beta=beta, v_max=v_max, level=level, u=res.u, u_nom=u_nom,
+                feasible=res.feasible, active=res.active, h_hat=h_hat, margin=margin,
+                env=L, covered=covered | ~is_r2)
+
+
+def step(carry: Carry, key, world: World, tables: LipschitzTables, p: RunParams, st: Static):
+    """One control step of one run; -> (carry, record or None)."""
+    t = carry.sup.t
+    out = control(jax.random.fold_in(key, t), carry.x, carry.sup.level, world, tables, p, st)
+    u = out["u"]
+    x_new = carry.x + st.dt * u
+    finite = jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(out["u_nom"]))
+    alive = ~carry.done
+    x_new = jnp.where(alive & finite, x_new, carry.x)
+
+    s_hat = route_progress(out["x_hat"], world.route)
+    d_prog = route_progress(out["x_hat"] + st.dt * u, world.route) - s_hat
+    new_sup, switched = sup.step(carry.sup, p.supervisor, d_prog, out["h_hat"])
+    supervised = alive & (p.variant == R2)  # R0 and R1 keep the top level
+    new_sup = jax.tree.map(lambda n, o: jnp.where(supervised, n, o), new_sup, carry.sup)
+    switched = switched & supervised
+
+    h_all = barrier_terms(x_new, world)[0]
+    h_true = jnp.min(h_all)
+    w_here, between = closest_pair_opening(x_new, world, h_all)
+    s_true = route_progress(x_new, world.route)
+    improved = s_true > carry.s_best + st.deadlock_progress
+    s_best = jnp.where(alive & improved, s_true, carry.s_best)
+    t_best = jnp.where(alive & improved, t + 1, carry.t_best)
+    reached = jnp.linalg.norm(x_new - world.goal) < st.goal_tolerance
+    deadlocked = (t + 1 - t_best) > st.deadlock_steps
+    status = carry.status | jnp.where(
+        alive,
+        _int(reached) * STATUS_REACHED | _int(deadlocked & ~reached) * STATUS_DEADLOCK
+        | _int(h_true < 0) * STATUS_COLLIDED | _int(~out["feasible"]) * STATUS_INFEASIBLE
+        | _int(~finite) * STATUS_NONFINITE | _int(~out["covered"]) * STATUS_UNCOVERED, 0)
+    done = carry.done | reached | deadlocked | ~finite
+    dist = jnp.linalg.norm(carry.x - out["x_hat"])
+    n_alive = _int(alive)
+    new = Carry(
+        x=x_new, sup=new_sup, done=done, status=status, s_best=s_best, t_best=t_best,
+        stuck=jnp.where(alive & deadlocked & ~reached, x_new, carry.stuck),
+        n_steps=carry.n_steps + n_alive,
+        min_true_h=jnp.where(alive, jnp.minimum(carry.min_true_h, h_true), carry.min_true_h),
+        n_active=carry.n_active + n_alive * _int(out["active"]),
+        sum_intervention=carry.sum_intervention
+        + jnp.where(alive & out["active"], jnp.linalg.norm(u - out["u_nom"]), 0.0),
+        n_infeasible=carry.n_infeasible + n_alive * _int(~out["feasible"]),
+        n_p1=carry.n_p1 + n_alive * _int(dist > out["eps"]),
+        n_switches=carry.n_switches + _int(switched),
+        sum_beta=carry.sum_beta + jnp.where(alive, out["beta"], 0.0),
+        min_traversed=jnp.where(alive & between, jnp.minimum(carry.min_traversed, w_here),
+                                carry.min_traversed),
+        t_goal=jnp.where(alive & reached, (t + 1) * st.dt, carry.t_goal),
+        sum_margin=carry.sum_margin + jnp.where(alive, out["margin"], 0.0),
+    )
+    if not st.record:
+        return new, None
+    rec = dict(x=carry.x, h_true=h_true, alive=alive, **{
+        k: out[k] for k in ("x_hat", "sigma_true", "sigma_star", "eps", "beta", "v_max",
+                            "level", "u", "u_nom", "margin", "env", "active")})
+    return new, rec
+
+
+def rollout(worlds: World, tables: LipschitzTables, p: RunParams, st: Static):
+    """Scan one run over the horizon; worlds/tables stacked (W, ...). -> (metrics, records)."""
+    world = _pick(worlds, p.world_index)
+    key = jax.random.fold_in(jax.random.key(0), p.seed)
+    carry, recs = jax.lax.scan(
+        lambda c, _: step(c, key, world, tables, p, st), init_carry(world, p), None,
+        length=st.n_steps)
+    return summarize(carry, world, st), recs
+
+
+def summarize(c: Carry, world: World, st: Static) -> dict:
+    """Per-run metrics (DESIGN §5 keys) from the final carry; array-valued."""
+    reached = (c.status & STATUS_REACHED) > 0
+    h_all = barrier_terms(c.x, world)[0]
+    _, idx = jax.lax.top_k(-h_all, 2)
+    at = jnp.where((c.status & STATUS_DEADLOCK) > 0, c.stuck, c.x)
+    w_stuck = min_opening(at, world.centers[idx[0]], world.radii[idx[0]],
+                          world.centers[idx[1]], world.radii[idx[1]])
+    w = jnp.where(reached, c.min_traversed, w_stuck)
+    n = jnp.maximum(c.n_steps, 1)
+    return dict(
+        reached_goal=reached, collided=c.min_true_h < 0, min_true_h=c.min_true_h,
+        c_eff=effective_clearance(w), cbf_active_frac=c.n_active / n,
+        mean_intervention=c.sum_intervention / jnp.maximum(c.n_active, 1),
+        t_goal=jnp.where(reached, c.t_goal, jnp.nan), n_switches=c.n_switches,
+        mean_beta=c.sum_beta / n, infeasible_steps=c.n_infeasible,
+        p1_violation_frac=c.n_p1 / n, mean_margin=c.sum_margin / n, status=c.status,
+        deadlocked=(c.status & STATUS_DEADLOCK) > 0, steps=c.n_steps,
+        final_progress=route_progress(c.x, world.route) / route_length(world.route),
+    )
+
+
+TRACES = {"batch_rollout": 0}
+"""How often the batched rollout was traced (each trace is one compilation)."""
+
+
+@functools.cache
+def batch_rollout(st: Static):
+    """jit(vmap(rollout)) over runs for one static signature (cached per Static); worlds and
+    tables (stacked over worlds) are shared by the batch."""
+
+    def one(w, t, p):
+        TRACES["batch_rollout"] += 1  # Python side effect: runs once per trace only
+        return rollout(w, t, p, st)
+
+    return jax.jit(jax.vmap(one, in_axes=(None, None, 0)))

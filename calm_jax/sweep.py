@@ -1,0 +1,263 @@
+"""Many configs -> one batched parameter pytree -> one rollout per static group -> per-job
+results.
+
+Jobs are validated first (a bad job gets its error; the others still run), expanded along their
+seed axis, grouped by static signature (shapes and compile-time switches only), and each group
+runs as ONE jit-compiled vmapped rollout (in fixed-size chunks when large). Worlds and their
+Lipschitz tables are built once per distinct world and padded to the group's common shape.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from calm_jax import config as C
+from calm_jax.lipschitz import build_tables, stack_tables, window_size
+from calm_jax.perception import Perception
+from calm_jax.rollout import (
+    ROBOTS,
+    STATUS_COLLIDED,
+    STATUS_DEADLOCK,
+    STATUS_INFEASIBLE,
+    STATUS_NONFINITE,
+    STATUS_REACHED,
+    STATUS_UNCOVERED,
+    TRACES,
+    RunParams,
+    Static,
+    batch_rollout,
+)
+from calm_jax.supervisor import SupervisorParams
+from calm_jax.world import World, build_world, pad_world, stack_worlds
+
+METRIC_KEYS = ("reached_goal", "collided", "min_true_h", "c_eff", "cbf_active_frac",
+               "mean_intervention", "t_goal", "n_switches", "mean_beta", "infeasible_steps",
+               "p1_violation_frac")
+"""The per-run metrics of DESIGN §5 (plus identifying fields added per job)."""
+
+STATUS_NAMES = {STATUS_REACHED: "reached", STATUS_DEADLOCK: "deadlocked",
+                STATUS_COLLIDED: "collided", STATUS_INFEASIBLE: "infeasible_steps",
+                STATUS_NONFINITE: "nonfinite", STATUS_UNCOVERED: "window_uncovered"}
+
+MAX_CHUNK = 4096
+"""Runs per compiled call; larger groups run in chunks of this size (padded, no recompile)."""
+
+@dataclasses.dataclass
+class JobResult:
+    """One job's outcome: ``metrics`` (dict; per-seed rows under "seeds" when seeds > 1),
+    ``records`` (per-step arrays when sim.record, else None) or ``error`` (a ConfigError)."""
+
+    metrics: dict | None = None
+    records: dict | None = None
+    error: Exception | None = None
+
+
+def compile_count() -> int:
+    """How many times the batched rollout has been traced (= compiled) in this process."""
+    return TRACES["batch_rollout"]
+
+
+def _static(cfg: C.Config, window: int) -> Static:
+    sim = cfg.sim
+    return Static(
+        n_steps=int(round(sim.horizon / sim.dt)), dt=float(sim.dt), top_k=int(sim.top_k),
+        window=window, deadlock_steps=int(round(sim.deadlock_time / sim.dt)),
+        deadlock_progress=float(sim.deadlock_progress),
+        goal_tolerance=float(sim.goal_tolerance), record=bool(sim.record))
+
+
+def _world_key(wc: C.WorldConf) -> tuple:
+    return tuple(sorted(dataclasses.asdict(wc).items()))
+
+
+@functools.lru_cache(maxsize=64)
+def _world_and_tables(key: tuple, n_obs: int, n_beacons: int, n_route: int):
+    wc = C.WorldConf(**dict(key))
+    world = pad_world(build_world(wc), n_obs, n_beacons, n_route)
+    tables = build_tables(jax.random.key(wc.table_seed), world, wc.cell, wc.n_pairs,
+                          certified=wc.certified)
+    return world, jax.device_get(tables)
+
+
+def _pad_grid(tables, nx: int, ny: int):
+    s = tables.slopes
+    pad = [(0, nx - s.shape[0]), (0, ny - s.shape[1])] + [(0, 0)] * (s.ndim - 2)
+    return dataclasses.replace(tables, slopes=np.pad(np.asarray(s), pad))
+
+
+def _run_params(cfg: C.Config, seed: int, world_index: int) -> RunParams:
+    fdt = jnp.zeros(()).dtype  # float32, or float64 under jax_enable_x64
+
+    def f32(v):
+        return np.asarray(v, dtype=fdt)
+
+    def i32(v):
+        return np.asarray(v, dtype=np.int32)
+
+    pe, s, r = cfg.perception, cfg.supervisor, cfg.robot
+    return RunParams(
+        variant=i32(ROBOTS[r.name]), seed=i32(seed), world_index=i32(world_index),
+        gamma=f32(r.gamma), eps_scale=f32(r.eps_scale), gain=f32(r.gain),
+        perception=Perception(f32(pe.sigma_min), f32(pe.sigma_max), f32(pe.s_max),
+                              f32(pe.confidence), f32(pe.noise_trunc)),
+        supervisor=SupervisorParams(
+            betas=f32(s.betas), v_maxs=f32(s.v_maxs), window=i32(s.T), hold=i32(s.T_hold),
+            eta_rel=f32(s.eta_rel), eta_up=f32(s.eta_up), h_rel=f32(s.h_rel), h_up=f32(s.h_up)))
+
+
+def _half_width(cfg: C.Config) -> float:
+    """Largest half-width of the active-cell box: eps_max * eps_scale + 2 dt v_max."""
+    pe = cfg.perception
+    return (pe.confidence * pe.sigma_max * cfg.robot.eps_scale
+            + 2 * cfg.sim.dt * max(cfg.supervisor.v_maxs))
+
+
+def _group_key(cfg: C.Config) -> tuple:
+    sim = dataclasses.replace(cfg.sim)
+    return (cfg.world.cell, cfg.world.n_pairs, len(cfg.supervisor.betas),
+            tuple(sorted(dataclasses.asdict(sim).items())))
+
+
+def _to_python(v):
+    v = np.asarray(v)
+    if v.dtype == bool:
+        return bool(v)
+    if np.issubdtype(v.dtype, np.integer):
+        return int(v)
+    f = float(v)
+    return None if math.isnan(f) else f
+
+
+def identifying_fields(cfg: C.Config) -> dict:
+    """The config fields that identify a job in metrics.json and summary.csv."""
+    return {"world": cfg.world.name, "robot": cfg.robot.name, "seed": cfg.seed,
+            "sigma_max": cfg.perception.sigma_max, "gamma": cfg.robot.gamma,
+            "T": cfg.supervisor.T, "T_hold": cfg.supervisor.T_hold,
+            "eta_rel": cfg.supervisor.eta_rel, "eta_up": cfg.supervisor.eta_up,
+            "h_rel": cfg.supervisor.h_rel, "h_up": cfg.supervisor.h_up,
+            "experiment": cfg.experiment}
+
+
+def run_metrics(m: dict, i: int) -> dict:
+    """Python metrics of run i of a batch (DESIGN §5 keys plus status names)."""
+    out = {k: _to_python(m[k][i]) for k in METRIC_KEYS}
+    status = int(m["status"][i])
+    out["status"] = [n for bit, n in STATUS_NAMES.items() if status & bit] or ["timeout"]
+    out["final_progress"] = _to_python(m["final_progress"][i])
+    out["mean_margin"] = _to_python(m["mean_margin"][i])
+    return out
+
+
+def seed_summary(rows: list[dict]) -> dict:
+    """Mean and 95% interval (normal approximation, t for small n) of numeric metrics."""
+    out = {}
+    for k in METRIC_KEYS + ("final_progress", "mean_margin"):
+        vals = np.array([np.nan if r[k] is None else float(r[k]) for r in rows])
+        ok = vals[~np.isnan(vals)]
+        if len(ok) == 0:
+            out[k] = {"mean": None, "ci95": None, "n": 0}
+            continue
+        half = 1.96 * ok.std(ddof=1) / math.sqrt(len(ok)) if len(ok) > 1 else 0.0
+        out[k] = {"mean": float(ok.mean()), "ci95": [float(ok.mean() - half),
+                                                     float(ok.mean() + half)], "n": len(ok)}
+    return out
+
+
+def run_configs(cfgs: list[Any], *, progress: Callable[[str], None] | None = None
+                ) -> list[JobResult]:
+    """Run every job (Config or DictConfig); one compiled call per static group.
+
+    Invalid jobs get ``JobResult(error=...)`` and do not stop the others.
+    """
+    say = progress or (lambda msg: None)
+    results = [JobResult() for _ in cfgs]
+    valid: list[tuple[int, C.Config]] = []
+    for j, raw in enumerate(cfgs):
+        try:
+            valid.append((j, C.validate(C.to_config(raw))))
+        except (C.ConfigError, ValueError, TypeError) as e:
+            results[j].error = e if isinstance(e, C.ConfigError) else C.ConfigError([str(e)])
+    groups: dict[tuple, list[tuple[int, C.Config]]] = {}
+    for j, cfg in valid:
+        groups.setdefault(_group_key(cfg), []).append((j, cfg))
+    for gi, members in enumerate(groups.values()):
+        _run_group(members, results, say, gi, len(groups))
+    return results
+
+
+def _run_group(members, results, say, gi, n_groups):
+    cfg0 = members[0][1]
+    wkeys = list(dict.fromkeys(_world_key(c.world) for _, c in members))
+    raw = [build_world(C.WorldConf(**dict(k))) for k in wkeys]
+    n_obs = max(w.n_obstacles for w in raw)
+    n_b = max(w.beacons.shape[0] for w in raw)
+    n_r = max(w.route.shape[0] for w in raw)
+    t0 = time.perf_counter()
+    built = [_world_and_tables(k, n_obs, n_b, n_r) for k in wkeys]
+    nx = max(t.slopes.shape[0] for _, t in built)
+    ny = max(t.slopes.shape[1] for _, t in built)
+    worlds: World = stack_worlds([w for w, _ in built])
+    tables = stack_tables([_pad_grid(t, nx, ny) for _, t in built])
+    say(f"group {gi + 1}/{n_groups}: {len(wkeys)} world(s) and Lipschitz tables ready in "
+        f"{time.perf_counter() - t0:.1f} s")
+    runs = []  # (job index, seed)
+    params = []
+    for j, cfg in members:
+        wi = wkeys.index(_world_key(cfg.world))
+        for s in range(cfg.seed, cfg.seed + cfg.seeds):
+            runs.append((j, s))
+            params.append(_run_params(cfg, s, wi))
+    window = window_size(cfg0.world.cell, max(_half_width(c) for _, c in members))
+    st = _static(cfg0, window)
+    fn = batch_rollout(st)
+    n = len(params)
+    chunk = min(n, MAX_CHUNK)
+    metrics, records = [], []
+    for lo in range(0, n, chunk):
+        part = params[lo:lo + chunk]
+        part += [part[-1]] * (chunk - len(part))  # pad the last chunk: same shape, no recompile
+        batch = jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs)), *part)
+        t0 = time.perf_counter()
+        m, rec = fn(worlds, tables, batch)
+        m = jax.device_get(m)
+        metrics.append(m)
+        records.append(jax.device_get(rec) if rec is not None else None)
+        dt = time.perf_counter() - t0
+        say(f"group {gi + 1}/{n_groups}: runs {lo + 1}-{min(lo + chunk, n)} of {n} "
+            f"({chunk * st.n_steps / dt / 1e6:.2f} M robot-steps/s incl. compile) "
+            f"in {dt:.1f} s")
+    per_job: dict[int, list[dict]] = {}
+    per_job_rec: dict[int, list[dict]] = {}
+    for r, (j, s) in enumerate(runs):
+        c, i = divmod(r, chunk)
+        row = run_metrics(metrics[c], i)
+        row["seed"] = s
+        per_job.setdefault(j, []).append(row)
+        if records[c] is not None:
+            per_job_rec.setdefault(j, []).append({k: v[i] for k, v in records[c].items()})
+    for j, cfg in members:
+        rows = per_job[j]
+        ident = identifying_fields(cfg)
+        if cfg.seeds == 1:
+            metrics_j = {**ident, **rows[0]}
+        else:
+            metrics_j = {**ident, "seeds": rows, "n_seeds": len(rows),
+                         "summary": seed_summary(rows)}
+        recs = per_job_rec.get(j)
+        results[j].metrics = metrics_j
+        results[j].records = recs[0] if recs and cfg.seeds == 1 else recs
+
+
+def default_progress(msg: str) -> None:
+    """Progress printer for long runs (stderr)."""
+    print(f"[calm-jax] {msg}", file=sys.stderr, flush=True)
