@@ -78,7 +78,7 @@ class SimConf:
     dt: float = 0.02  # [s] (50 Hz)
     top_k: int = 4  # obstacles entering the filter's candidate enumeration
     deadlock_time: float = 5.0  # no route progress of deadlock_progress for this long [s]
-    deadlock_progress: float = 0.05  # [m]
+    deadlock_progress: float = 0.25  # [m]
     goal_tolerance: float = 0.25  # [m]
     record: bool = False  # keep per-step records (figures)
 

@@ -62,7 +62,7 @@ class Static:
     top_k: int = 4
     window: int = 4
     deadlock_steps: int = 250
-    deadlock_progress: float = 0.05
+    deadlock_progress: float = 0.25
     goal_tolerance: float = 0.25
     record: bool = False
 

@@ -258,6 +258,36 @@ def _run_group(members, results, say, gi, n_groups):
         results[j].records = recs[0] if recs and cfg.seeds == 1 else recs
 
 
+_PRECOMPUTED: dict[str, JobResult] = {}
+
+
+def job_key(cfg) -> str:
+    """A job's identity: its resolved config (not its position in a sweep)."""
+    import json
+
+    return json.dumps(dataclasses.asdict(C.to_config(cfg)), sort_keys=True, default=str)
+
+
+def precompute(cfgs: list, *, progress=None) -> list[JobResult]:
+    """Run a sweep's jobs as batched groups and keep the results for :func:`take_precomputed`
+    (the batched launcher calls this, then lets Hydra run each job's task function)."""
+    res = run_configs(cfgs, progress=progress)
+    for cfg, r in zip(cfgs, res, strict=True):
+        try:
+            _PRECOMPUTED[job_key(cfg)] = r
+        except Exception:  # an unparseable job keeps its error; its task re-raises it
+            pass
+    return res
+
+
+def take_precomputed(cfg) -> JobResult | None:
+    """Pop the precomputed result of this job, if the batched launcher ran it."""
+    try:
+        return _PRECOMPUTED.pop(job_key(cfg), None)
+    except Exception:
+        return None
+
+
 def default_progress(msg: str) -> None:
     """Progress printer for long runs (stderr)."""
     print(f"[calm-jax] {msg}", file=sys.stderr, flush=True)

@@ -1,0 +1,66 @@
+"""The ``calm-jax`` command: a Hydra app over ``conf/``.
+
+``calm-jax`` runs one job (default: Gap world, R0) and writes ``metrics.json`` to the run
+folder; ``calm-jax -m ...`` runs a sweep (with the batched launcher: one compiled rollout for
+all jobs, each job folder still gets ``.hydra/`` and ``metrics.json``).
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+
+from calm_jax import config as C
+from calm_jax import results, sweep
+
+log = logging.getLogger("calm_jax")
+
+CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+"""The repository's ``conf/`` folder (the package is installed editable, see README)."""
+
+
+def run_job(cfg: DictConfig) -> dict:
+    """Task function: the job's result (precomputed by the batched launcher, or run now),
+    written atomically to ``<output_dir>/metrics.json``. Raises ConfigError on bad input."""
+    out = Path(HydraConfig.get().runtime.output_dir)
+    res = sweep.take_precomputed(cfg)
+    if res is None:
+        res = sweep.run_configs([cfg], progress=sweep.default_progress)[0]
+    if res.error is not None:
+        raise res.error
+    results.write_json(out / results.METRICS_FILE, res.metrics)
+    if res.records is not None:
+        recs = res.records if isinstance(res.records, dict) else {
+            f"seed{i}_{k}": v for i, r in enumerate(res.records) for k, v in r.items()}
+        results.write_npz(out / "records.npz", recs)
+    m = res.metrics
+    brief = {k: m.get(k) for k in ("reached_goal", "collided", "c_eff", "t_goal")}
+    log.info("%s/%s seed %s: %s -> %s", m["world"], m["robot"], m["seed"], brief,
+             out / results.METRICS_FILE)
+    return m
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
+def _app(cfg: DictConfig):
+    try:
+        return run_job(cfg)
+    except C.ConfigError as e:
+        if HydraConfig.get().mode.name == "MULTIRUN":
+            raise
+        for p in e.problems:
+            print(f"calm-jax: config error: {p}", file=sys.stderr)
+        sys.exit(2)
+
+
+def main() -> None:
+    C.register_configs()
+    _app()
+
+
+if __name__ == "__main__":
+    main()

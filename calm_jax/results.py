@@ -1,0 +1,55 @@
+"""Results on disk, written atomically: a temporary file in the same folder, then a rename, so a
+reader (or a rerun after Ctrl-C) sees either the whole file or none of it."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+METRICS_FILE = "metrics.json"
+
+
+def write_atomic(path: str | os.PathLike, data: bytes) -> Path:
+    """Write bytes to path via a temporary sibling and os.replace; -> the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def write_json(path, obj) -> Path:
+    """Atomic JSON (NaN/Inf written as null)."""
+    def clean(o):
+        if isinstance(o, dict):
+            return {k: clean(v) for k, v in o.items()}
+        if isinstance(o, (list, tuple)):
+            return [clean(v) for v in o]
+        if isinstance(o, float) and not np.isfinite(o):
+            return None
+        if isinstance(o, np.generic):
+            return clean(o.item())
+        return o
+
+    return write_atomic(path, (json.dumps(clean(obj), indent=2) + "\n").encode())
+
+
+def write_npz(path, arrays: dict) -> Path:
+    """Atomic compressed .npz of numpy arrays."""
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+    return write_atomic(path, buf.getvalue())

@@ -1,0 +1,7 @@
+horizon: 60.0
+dt: 0.02
+top_k: 4
+deadlock_time: 5.0
+deadlock_progress: 0.25
+goal_tolerance: 0.25
+record: false
