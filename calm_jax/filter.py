@@ -1,0 +1,387 @@
+"""The MR-CBF safety filter: a 2-D second-order-cone QP solved branch-free.
+
+Problem (DESIGN.md section 4)::
+
+    minimise ||u - u_nom||^2  over u in R^2
+    s.t.     G_k . u - b_k ||u|| >= c_k     for every unmasked row k
+             |u_0| <= v_max, |u_1| <= v_max
+
+Method. Write ``u = rho e(theta)`` with ``e = (cos, sin)``. Along a fixed direction every
+constraint (cone row or box face) is an interval on ``rho >= 0``: with ``q = G_k . e - b_k`` the row
+reads ``rho q >= c_k``. The best ``rho`` on a ray is a clip of ``u_nom . e`` into the intersection,
+so only ``theta`` is left to choose. The four box faces are rows too (``-s e_i . u >= -v_max``, with
+``b = 0``), so one formula covers cones, faces and corners. Candidate directions:
+
+1. a ring of ``n_ring`` equally spaced directions;
+2. the direction of ``u_nom``;
+3. every pairwise vertex: both rows active gives ``(c_i G_j - c_j G_i) . e = c_i b_j - c_j b_i``,
+   i.e. ``a . e = d``, two closed-form solutions;
+4. the projection of ``u_nom`` on each line ``G_k . u = c_k`` (exact single-active optimum for
+   ``b_k = 0`` and for box faces);
+5. ``refine_rounds`` rounds of ``n_refine`` directions in a shrinking window around the best,
+   then ``newton_steps`` safeguarded Newton steps on the 1-D cost ``f(theta)`` (the smooth
+   single-active cone optimum for ``b_k > 0``);
+6. ``u = 0``.
+
+For ``b = 0`` the set contains the exact QP optimum (at most two constraints are active in 2-D).
+For ``b >= 0`` the feasible set is convex, so ``f(theta)`` has no spurious local minimum on the
+(connected) arc of feasible directions and the bracketing refinement converges to the optimum.
+Every candidate is checked by direct evaluation of its slacks, so the selected ``u`` never violates
+a constraint beyond a rounding-level tolerance whatever the refinement does.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+N_RING = 64
+"""Directions in the coarse ring."""
+N_REFINE = 16
+"""Directions per refinement round."""
+REFINE_ROUNDS = 5
+"""Refinement rounds; each shrinks the window by ``2 / (N_REFINE - 1)``."""
+NEWTON_STEPS = 2
+"""Safeguarded Newton steps on ``f(theta)`` after the refinement."""
+NORM_BOUNDS = ("exact", "conservative")
+
+_SQRT2 = math.sqrt(2.0)
+# Unit box rows: -s e_i . u >= -v_max for the faces u_0 <= v, u_0 >= -v, u_1 <= v, u_1 >= -v.
+_BOX_G = np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, -1.0], [0.0, 1.0]])
+
+
+class FilterResult(NamedTuple):
+    """Output of :func:`safety_filter`.
+
+    u: ``(2,)`` filtered input, always inside the box.
+    feasible: ``()`` bool, True iff ``u`` satisfies every unmasked row with its own ``||u||``
+        (up to a relative tolerance of 1e-10 in float64, 1e-6 in float32).
+    violation: ``()`` max over unmasked rows of ``max(0, c_k - G_k u + b_k ||u||)``; 0 if feasible.
+    active: ``()`` bool, True iff the filter intervened (``u`` differs from ``u_nom``).
+    """
+
+    u: jax.Array
+    feasible: jax.Array
+    violation: jax.Array
+    active: jax.Array
+
+
+class _Rows(NamedTuple):
+    """Constraint rows ``G . u - b ||u|| >= c``, each scaled to max-abs entry 1 by ``scale``."""
+
+    G: jax.Array  # (K, 2)
+    c: jax.Array  # (K,)
+    b: jax.Array  # (K,)
+    scale: jax.Array  # (K,) positive; raw row = scale * normalised row
+    g_norm: jax.Array  # (K,) ||G_k|| of the normalised row
+
+
+class _Candidates(NamedTuple):
+    """Evaluated candidates ``u = rho e(theta)``, all fields ``(M,)``."""
+
+    theta: jax.Array
+    cap: jax.Array  # upper limit on rho (0 for the u = 0 candidate)
+    rho: jax.Array
+    cost: jax.Array  # ||u - u_nom||^2 - ||u_nom||^2
+    feasible: jax.Array
+    violation: jax.Array  # raw units
+
+
+# ---------------------------------------------------------------------------------------------
+# NaN-safe primitives (finite values and finite derivatives everywhere).
+
+
+def _safe_sqrt(x):
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def _safe_norm2(x, y):
+    """``hypot(x, y)`` with a zero (not NaN) derivative at the origin."""
+    nz = (x != 0) | (y != 0)
+    return jnp.where(nz, jnp.hypot(jnp.where(nz, x, 1.0), jnp.where(nz, y, 0.0)), 0.0)
+
+
+def _safe_atan2(y, x):
+    """``atan2(y, x)``, 0 at the origin with finite derivatives."""
+    nz = (x != 0) | (y != 0)
+    return jnp.arctan2(jnp.where(nz, y, 0.0), jnp.where(nz, x, 1.0))
+
+
+def _norm(u):
+    """``||u||`` of a ``(2,)`` vector."""
+    return _safe_norm2(u[0], u[1])
+
+
+# ---------------------------------------------------------------------------------------------
+# Public helper.
+
+
+def constraint_slack(u, G, c, b=None):
+    """Slack ``G u - b ||u|| - c`` of every row: ``u`` ``(2,)``, ``G`` ``(K, 2)`` -> ``(K,)``."""
+    u, G, c = jnp.asarray(u), jnp.asarray(G), jnp.asarray(c)
+    b = jnp.zeros_like(c) if b is None else jnp.asarray(b)
+    return G @ u - b * _norm(u) - c
+
+
+# ---------------------------------------------------------------------------------------------
+# Building blocks.
+
+
+def _normalise(G, c, b):
+    scale = jnp.maximum(jnp.max(jnp.abs(G), axis=-1), jnp.maximum(jnp.abs(c), jnp.abs(b)))
+    scale = jnp.where(scale > 0, scale, 1.0)
+    Gn = G / scale[:, None]
+    return _Rows(Gn, c / scale, b / scale, scale, _safe_norm2(Gn[:, 0], Gn[:, 1]))
+
+
+def _on_ray(theta, cap, rows, u_nom, reach, rtol):
+    """Best ``rho`` in ``[0, cap]`` along ``e(theta)`` and its cost, feasibility and violation.
+
+    ``rows`` ends with the 4 box rows.
+    ``reach`` bounds every ``rho`` (>= the box radius in any direction); bounds beyond it are
+    replaced by ``reach`` before dividing, so no division overflows. Scalars in, scalars out.
+    """
+    e = jnp.stack([jnp.cos(theta), jnp.sin(theta)])
+    q = rows.G @ e - rows.b  # row k reads rho * q_k >= c_k
+    along = u_nom @ e
+    lower = rows.c > 0  # needs rho >= c/q (impossible if q <= 0)
+    lower_in = lower & (q * reach >= rows.c)
+    lo_k = jnp.where(
+        lower_in,
+        rows.c / jnp.where(lower_in, q, 1.0),
+        jnp.where(lower & (q > 0), reach, 0.0),
+    )
+    upper_in = (rows.c <= 0) & (q < 0) & (q * reach < rows.c)  # rho <= c/q < reach
+    hi_k = jnp.where(upper_in, rows.c / jnp.where(upper_in, q, -1.0), reach)
+    lo = jnp.maximum(jnp.max(lo_k), 0.0)
+    hi = jnp.minimum(jnp.min(hi_k), cap)
+    hi_box = jnp.min(hi_k[-4:])  # the box rows come last
+    # Infeasible ray: go as far as the box allows towards the lower bounds.
+    rho = jnp.where(lo <= hi, jnp.clip(along, lo, hi), jnp.minimum(lo, hi_box))
+    rho = jnp.minimum(rho, cap)
+    slack = rho * q - rows.c  # normalised units; equals G.u - b||u|| - c for rho >= 0
+    tol = 0.5 * rtol * (1.0 / rows.scale + jnp.abs(rows.c) + (rows.g_norm + jnp.abs(rows.b)) * rho)
+    cost = rho * (rho - 2.0 * along)
+    feasible = jnp.all(slack >= -tol) & jnp.isfinite(cost)
+    violation = jnp.maximum(jnp.max(-slack * rows.scale), 0.0)
+    return _Candidates(theta, cap, rho, cost, feasible, violation)
+
+
+def _best_index(cand, rtol):
+    """Index of the cheapest feasible candidate, else of the least violating (near-ties, within
+    ``rtol``: the cheapest)."""
+    big = jnp.asarray(jnp.inf, cand.cost.dtype)
+    cost = jnp.where(jnp.isfinite(cand.cost), cand.cost, big)
+    violation = jnp.where(jnp.isfinite(cand.violation), cand.violation, big)
+    least = jnp.min(violation)
+    i_feasible = jnp.argmin(jnp.where(cand.feasible, cost, big))
+    i_least = jnp.argmin(jnp.where(violation <= least + rtol * (1.0 + least), cost, big))
+    return jnp.where(jnp.any(cand.feasible), i_feasible, i_least)
+
+
+def _take(cand, i):
+    return jax.tree.map(lambda x: x[i][None], cand)
+
+
+def _concat(a, b):
+    return jax.tree.map(lambda x, y: jnp.concatenate([x, y]), a, b)
+
+
+def _merge(best, new, rtol):
+    """Best of the ``(1,)`` incumbent and the ``(M,)`` new candidates, as a ``(1,)`` candidate."""
+    both = _concat(best, new)
+    return _take(both, _best_index(both, rtol))
+
+
+def _vertex_directions(rows):
+    """Directions where two rows are active together: ``(c_i G_j - c_j G_i) . e = c_i b_j - c_j b_i``.
+
+    ``(P, 2)`` pairs -> ``(2 P,)`` angles (both roots; spurious ones are harmless candidates).
+    """
+    i, j = np.triu_indices(rows.c.shape[0], 1)
+    a = rows.c[i, None] * rows.G[j] - rows.c[j, None] * rows.G[i]
+    d = rows.c[i] * rows.b[j] - rows.c[j] * rows.b[i]
+    norm_a = _safe_norm2(a[:, 0], a[:, 1])
+    phi = _safe_atan2(a[:, 1], a[:, 0])
+    cos_half = jnp.clip(d / jnp.where(norm_a > 0, norm_a, 1.0), -1.0, 1.0)
+    half = jnp.arctan2(_safe_sqrt(1.0 - cos_half * cos_half), cos_half)
+    return jnp.concatenate([phi + half, phi - half])
+
+
+def _projection_directions(rows, u_nom):
+    """Direction of the projection of ``u_nom`` on each line ``G_k . u = c_k``: ``(K,)``."""
+    gg = jnp.sum(rows.G * rows.G, axis=-1)
+    t = (rows.c - rows.G @ u_nom) / jnp.where(gg > 0, gg, 1.0)
+    p = u_nom[None, :] + t[:, None] * rows.G
+    return _safe_atan2(p[:, 1], p[:, 0])
+
+
+def _newton_direction(theta, cost_on_ray, max_step):
+    """One safeguarded Newton step on ``f(theta)``, limited to ``|step| <= max_step``."""
+    one = jnp.ones_like(theta)
+
+    def slope(t):
+        return jax.jvp(cost_on_ray, (t,), (one,))[1]
+
+    f1, f2 = jax.jvp(slope, (theta,), (one,))
+    ok = (f2 > 0) & jnp.isfinite(f1) & jnp.isfinite(f2)
+    newton = -f1 / jnp.where(ok, f2, 1.0)
+    step = jnp.where(ok, newton, -jnp.sign(jnp.where(jnp.isfinite(f1), f1, 0.0)) * max_step)
+    return theta + jnp.clip(step, -max_step, max_step)
+
+
+def _check_static(top_k, norm_bound, n_ring, n_refine, refine_rounds, newton_steps):
+    if norm_bound not in NORM_BOUNDS:
+        raise ValueError(f"norm_bound must be one of {NORM_BOUNDS}, got {norm_bound!r}")
+    if top_k is not None and (isinstance(top_k, bool) or not isinstance(top_k, int) or top_k < 1):
+        raise ValueError(f"top_k must be None or a positive int, got {top_k!r}")
+    for name, value, least in (
+        ("n_ring", n_ring, 4),
+        ("n_refine", n_refine, 3),
+        ("refine_rounds", refine_rounds, 0),
+        ("newton_steps", newton_steps, 0),
+    ):
+        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            raise ValueError(f"{name} must be an int >= {least}, got {value!r}")
+
+
+# ---------------------------------------------------------------------------------------------
+# The filter.
+
+
+def safety_filter(
+    u_nom,
+    G,
+    c,
+    v_max,
+    b=None,
+    *,
+    mask=None,
+    top_k=None,
+    norm_bound="exact",
+    n_ring=N_RING,
+    n_refine=N_REFINE,
+    refine_rounds=REFINE_ROUNDS,
+    newton_steps=NEWTON_STEPS,
+) -> FilterResult:
+    """Minimise ``||u - u_nom||^2`` s.t. ``G_k u - b_k ||u|| >= c_k`` (unmasked k), ``|u_i| <= v_max``.
+
+    Args:
+      u_nom: ``(2,)`` nominal input.
+      G: ``(K, 2)`` constraint gradients; c: ``(K,)`` right-hand sides.
+      v_max: ``()`` box half-width (negative values are treated as 0).
+      b: ``(K,)`` norm coefficients (``b >= 0`` for the MR-CBF margin); zeros if None.
+      mask: ``(K,)`` bool, rows with False are ignored whatever their values; all True if None.
+      top_k: static; only the ``top_k`` rows with the smallest lower bound of their slack over the
+        box enter the candidate search (rows with a non-negative bound are provably inert). All
+        rows are still checked against the returned ``u``, so ``feasible`` stays truthful.
+      norm_bound: static; ``"exact"`` keeps ``||u||``; ``"conservative"`` replaces it by the box
+        bound ``sqrt(2) v_max`` (rows become half-planes ``G_k u >= c_k + b_k sqrt(2) v_max``),
+        and ``feasible``/``violation`` refer to those half-planes.
+      n_ring, n_refine, refine_rounds, newton_steps: static search resolution.
+
+    Returns:
+      :class:`FilterResult` (``u`` ``(2,)``; ``feasible``, ``violation``, ``active`` scalars).
+      When no input is feasible, ``u`` is the least violating candidate and ``feasible`` is False.
+    """
+    _check_static(top_k, norm_bound, n_ring, n_refine, refine_rounds, newton_steps)
+    operands = (u_nom, G, c, v_max) + (() if b is None else (b,))
+    dtype = jnp.result_type(*operands, float)
+    u_nom = jnp.asarray(u_nom, dtype)
+    G = jnp.asarray(G, dtype)
+    c = jnp.asarray(c, dtype)
+    K = c.shape[0] if c.ndim == 1 else -1
+    b = jnp.zeros((max(K, 0),), dtype) if b is None else jnp.asarray(b, dtype)
+    mask = jnp.ones((max(K, 0),), bool) if mask is None else jnp.asarray(mask, bool)
+    if u_nom.shape != (2,) or G.shape != (K, 2) or b.shape != (K,) or mask.shape != (K,):
+        raise ValueError(
+            "safety_filter expects u_nom (2,), G (K, 2), c, b, mask (K,); got "
+            f"u_nom {u_nom.shape}, G {G.shape}, c {c.shape}, b {b.shape}, mask {mask.shape}"
+        )
+    v = jnp.maximum(jnp.asarray(v_max, dtype), 0.0)
+    if v.shape != ():
+        raise ValueError(f"v_max must be a scalar, got shape {v.shape}")
+    rtol = 1e-10 if dtype == jnp.float64 else 1e-6
+    reach = _SQRT2 * v
+
+    if norm_bound == "conservative":
+        c = c + b * reach
+        b = jnp.zeros_like(b)
+    # Masked rows become the inert row 0 . u - 0 ||u|| >= -1 (their values never enter arithmetic).
+    G_live = jnp.where(mask[:, None], G, 0.0)
+    c_live = jnp.where(mask, c, -1.0)
+    b_live = jnp.where(mask, b, 0.0)
+
+    rows = _normalise(G_live, c_live, b_live)
+    if top_k is not None and top_k < K:
+        slack_lower_bound = (
+            -(jnp.abs(rows.G[:, 0]) + jnp.abs(rows.G[:, 1])) * v
+            - jnp.maximum(rows.b, 0.0) * reach
+            - rows.c
+        )
+        _, keep = jax.lax.top_k(-slack_lower_bound, top_k)
+        rows = jax.tree.map(lambda x: x[keep], rows)
+    box = _normalise(jnp.asarray(_BOX_G, dtype), -jnp.broadcast_to(v, (4,)), jnp.zeros((4,), dtype))
+    rows = _concat(rows, box)
+
+    def on_rays(thetas, caps):
+        return jax.vmap(_on_ray, in_axes=(0, 0, None, None, None, None))(
+            thetas, caps, rows, u_nom, reach, rtol
+        )
+
+    def on_rays_uncapped(thetas):
+        return on_rays(thetas, jnp.broadcast_to(reach, thetas.shape))
+
+    # 1-4 and 6: ring, nominal direction, vertices, projections, u = 0.
+    ring = jnp.arange(n_ring, dtype=dtype) * (2.0 * math.pi / n_ring)
+    thetas = jnp.concatenate(
+        [
+            ring,
+            _safe_atan2(u_nom[1], u_nom[0])[None],
+            _vertex_directions(rows),
+            _projection_directions(rows, u_nom),
+        ]
+    )
+    cand = on_rays_uncapped(thetas)
+    zero = on_rays(jnp.zeros((1,), dtype), jnp.zeros((1,), dtype))
+    cand = _concat(cand, zero)
+    best = _take(cand, _best_index(cand, rtol))
+
+    # 5: bracketing refinement (the optimum lies within one sample spacing of the best sample).
+    half_width = 2.0 * math.pi / n_ring
+    offsets = jnp.linspace(-1.0, 1.0, n_refine, dtype=dtype)
+    for _ in range(refine_rounds):
+        best = _merge(best, on_rays_uncapped(best.theta[0] + half_width * offsets), rtol)
+        half_width *= 2.0 / (n_refine - 1)
+
+    def cost_on_ray(theta):
+        return _on_ray(theta, reach, rows, u_nom, reach, rtol).cost
+
+    for _ in range(newton_steps):
+        theta = _newton_direction(best.theta[0], cost_on_ray, half_width)
+        best = _merge(best, on_rays_uncapped(theta[None]), rtol)
+
+    rho, theta = best.rho[0], best.theta[0]
+    u_polar = jnp.clip(rho * jnp.stack([jnp.cos(theta), jnp.sin(theta)]), -v, v)
+
+    # A feasible u_nom is its own optimum: return it bit-exactly.
+    nominal_ok = jnp.all(jnp.abs(u_nom) <= v) & jnp.all(
+        constraint_slack(u_nom, G_live, c_live, b_live) >= 0
+    )
+    u = jnp.where(nominal_ok, u_nom, u_polar)
+
+    # Truthful flags: every unmasked row (pruned or not) against the returned u.
+    slack = constraint_slack(u, G_live, c_live, b_live)
+    norm_u = _norm(u)
+    g_norm = _safe_norm2(G_live[:, 0], G_live[:, 1])
+    tol = rtol * (1.0 + jnp.abs(c_live) + (g_norm + jnp.abs(b_live)) * norm_u)
+    feasible = jnp.all(slack >= -tol)
+    violation = jnp.where(feasible, 0.0, jnp.max(jnp.maximum(-slack, 0.0), initial=0.0))
+    step_tol = max(1e-9, 100.0 * float(jnp.finfo(dtype).eps))
+    active = _norm(u - u_nom) > step_tol * (1.0 + _norm(u_nom))
+    return FilterResult(u, feasible, violation.astype(dtype), active)
