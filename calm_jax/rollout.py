@@ -72,6 +72,7 @@ jax.tree_util.register_dataclass(
 
 
 class Carry(NamedTuple):
+    t: jax.Array
     x: jax.Array
     sup: sup.SupervisorState
     done: jax.Array
@@ -105,7 +106,7 @@ def init_carry(world: World, p: RunParams) -> Carry:
     z = jnp.zeros((), dt)
     i0 = jnp.zeros((), jnp.int32)
     return Carry(
-        x=world.start, sup=sup.init_state(p.supervisor, dt), done=jnp.zeros((), bool),
+        t=i0, x=world.start, sup=sup.init_state(p.supervisor, dt), done=jnp.zeros((), bool),
         status=i0, s_best=z, t_best=i0, stuck=world.start, n_steps=i0,
         min_true_h=jnp.asarray(jnp.inf, dt), n_active=i0, sum_intervention=z, n_infeasible=i0,
         n_p1=i0, n_switches=i0, sum_beta=z, min_traversed=jnp.asarray(jnp.inf, dt), t_goal=z,
@@ -143,7 +144,7 @@ def control(key, x, level, world: World, tables: LipschitzTables, p: RunParams, 
 
 def step(carry: Carry, key, world: World, tables: LipschitzTables, p: RunParams, st: Static):
     """One control step of one run; -> (carry, record or None)."""
-    t = carry.sup.t
+    t = carry.t
     out = control(jax.random.fold_in(key, t), carry.x, carry.sup.level, world, tables, p, st)
     u = out["u"]
     x_new = carry.x + st.dt * u
@@ -176,7 +177,7 @@ def step(carry: Carry, key, world: World, tables: LipschitzTables, p: RunParams,
     dist = jnp.linalg.norm(carry.x - out["x_hat"])
     n_alive = _int(alive)
     new = Carry(
-        x=x_new, sup=new_sup, done=done, status=status, s_best=s_best, t_best=t_best,
+        t=t + 1, x=x_new, sup=new_sup, done=done, status=status, s_best=s_best, t_best=t_best,
         stuck=jnp.where(alive & deadlocked & ~reached, x_new, carry.stuck),
         n_steps=carry.n_steps + n_alive,
         min_true_h=jnp.where(alive, jnp.minimum(carry.min_true_h, h_true), carry.min_true_h),

@@ -146,25 +146,30 @@ def cluttered_world(seed: int = 0, n_filler: int = 24, obstacle_radius: float = 
     """The Cluttered world (paper Fig. 9b): a bent route through a dense field of circles.
 
     The route runs (0,-4) -> (7,-4) -> (14,1) -> (22,4); five openings of known widths
-    (CLUTTERED_OPENINGS) sit on straight parts of it, and ``n_filler`` circles of radius 0.5-1.2
-    m are scattered (seeded) at least 1.4 m of clearance away from the route, start and goal.
-    Beacons cover the first half well and the second half poorly.
+    (CLUTTERED_OPENINGS, narrowest 1.75 m) sit on straight parts of it, and ``n_filler`` circles
+    of radius 0.5-1.2 m are scattered (seeded) with at least 2 m of clearance beyond their
+    barrier from the route. Beacons (2.5 m to either side of openings 2-4, one beside opening 5)
+    give good estimates through the middle openings and a moderate one at the narrowest.
     """
     route = np.array([(0.0, -4.0), (7.0, -4.0), (14.0, 1.0), (22.0, 4.0)])
     seg_pts = [(0, 0.45), (1, 0.3), (1, 0.75), (2, 0.3), (2, 0.7)]
-    centers, radii = [], []
-    for (i, f), w in zip(seg_pts, CLUTTERED_OPENINGS, strict=True):
+    centers, radii, beacons = [], [], []
+    for k, ((i, f), w) in enumerate(zip(seg_pts, CLUTTERED_OPENINGS, strict=True)):
         a, b = route[i], route[i + 1]
-        centers += _opening_pair(a + f * (b - a), b - a, w, obstacle_radius)
+        point = a + f * (b - a)
+        centers += _opening_pair(point, b - a, w, obstacle_radius)
         radii += [obstacle_radius, obstacle_radius]
+        if 1 <= k <= 3:
+            beacons += _opening_pair(point, b - a, 5.0 - obstacle_radius * 2, obstacle_radius)
+        elif k == 4:
+            beacons += _opening_pair(point, b - a, 6.0 - obstacle_radius * 2, obstacle_radius)[:1]
     lo, hi = np.array([-2.0, -8.0]), np.array([24.0, 8.0])
     rng = np.random.default_rng(seed)
     tries = 0
     while len(radii) < 10 + n_filler and tries < 20000:
         tries += 1
         c, r = rng.uniform(lo, hi), rng.uniform(0.5, 1.2)
-        clear = r + D_ROBOT / 2 + 1.4
-        if _dist_to_polyline(c, route) < clear:
+        if _dist_to_polyline(c, route) < r + D_ROBOT / 2 + 2.0:
             continue
         gaps = [np.linalg.norm(c - np.array(o)) - r - ro
                 for o, ro in zip(centers, radii, strict=True)]
@@ -172,8 +177,6 @@ def cluttered_world(seed: int = 0, n_filler: int = 24, obstacle_radius: float = 
             continue
         centers.append(tuple(c))
         radii.append(r)
-    beacons = [(2.0, -1.5), (2.0, -6.5), (6.5, -1.0), (7.0, -7.0), (11.0, 2.5), (10.0, -3.5),
-               (20.0, 7.5)]
     return make_world(centers, radii, beacons, lo=lo, hi=hi, start=route[0], goal=route[-1],
                       route=route)
 
