@@ -37,6 +37,8 @@ class WorldConf:
     n_pairs: int = 64  # sampled pairs per cell (eq. 10)
     certified: bool = True  # raise beta = 100 to the exact per-cell supremum (DESIGN §6)
     table_seed: int = 0  # key of the table sampling (deterministic per world)
+    start: list[float] | None = None  # override the world's start [x, y] (route starts here)
+    goal: list[float] | None = None  # override the world's goal [x, y] (route ends here)
 
 
 @dataclass

@@ -118,7 +118,7 @@ def build_tables(key, world: World, cell: float = 0.5, n_pairs: int = 64, *,
     nx, ny = grid_shape(world, cell)
     kg, kp = jax.random.split(key)
     ix, iy = jnp.meshgrid(jnp.arange(nx), jnp.arange(ny), indexing="ij")
-    corners = world.lo + cell * jnp.stack([ix, iy], -1).astype(world.lo.dtype)  # (nx, ny, 2)
+    corners = world.lo[None, None] + cell * jnp.stack([ix, iy], -1).astype(world.lo.dtype)  # (nx, ny, 2)
     u = jax.random.uniform(kp, (nx, ny, n_pairs, 2, 2), dtype=world.lo.dtype)
     pts = corners[:, :, None, None, :] + cell * u  # (nx, ny, N, 2 points, 2)
     radius_b = world.barrier_radii
@@ -159,7 +159,7 @@ def active_window(origin, cell, n_cells, x_hat, half_width, window: int):
     lo_box, hi_box = x_hat - half_width, x_hat + half_width
     first = jnp.floor((lo_box - origin) / cell).astype(jnp.int32)
     last = jnp.floor((hi_box - origin) / cell).astype(jnp.int32)
-    start = jnp.clip(first, 0, n - window)
+    start = jnp.clip(first, 0, n - window).astype(jnp.int32)
     idx = start[:, None] + jnp.arange(window)[None, :]  # (2, W)
     meets = (idx >= first[:, None]) & (idx <= last[:, None])
     covered = jnp.all((first >= 0) & (last <= n - 1) & (last - start < window))
@@ -183,8 +183,9 @@ def envelope(tables: LipschitzTables, world_index, x_hat, half_width, beta, wind
     i0 = jnp.clip(jnp.floor(pos).astype(jnp.int32), 0, max(n_pairs - 2, 0))
     frac = pos - i0
     k = tables.slopes.shape[3]
+    zero = jnp.zeros((), jnp.int32)
     sl = jax.lax.dynamic_slice(
-        tables.slopes, (world_index, start[0], start[1], 0, 0, i0),
+        tables.slopes, (jnp.asarray(world_index, jnp.int32), start[0], start[1], zero, zero, i0),
         (1, window, window, k, N_QUANTITIES, min(2, n_pairs)))[0]
     pct = sl[..., 0] + frac * (sl[..., -1] - sl[..., 0])  # (W, W, K, 3)
     env = jnp.max(jnp.where(mask[:, :, None, None], pct, 0.0), axis=(0, 1))

@@ -49,7 +49,7 @@ N_ANGLES = 24
 
 def beacon_magnitude(x, beacons, beacon_mask, s_max):
     """Aggregate magnitude S(x) = sum_r clip(1 - ||x - c_r|| / s_max, 0, 1); x (2,) -> ()."""
-    d = jnp.linalg.norm(x - beacons, axis=-1)
+    d = jnp.linalg.norm(x[None] - beacons, axis=-1)
     return jnp.sum(jnp.where(beacon_mask, jnp.clip(1.0 - d / s_max, 0.0, 1.0), 0.0))
 
 
@@ -85,9 +85,9 @@ def sigma_star(x_hat, world, perc: Perception, radius=None):
     sigma_max (P2). Hence sigma* >= sigma(z) for every z in the ball.
     """
     radius = perc.eps_max if radius is None else radius
-    pts = x_hat + radius * ring_offsets()
+    pts = x_hat[None] + radius * ring_offsets()
     ring_max = jnp.max(jax.vmap(lambda z: noise_sigma(z, world, perc))(pts))
-    d = jnp.linalg.norm(x_hat - world.beacons, axis=-1)
+    d = jnp.linalg.norm(x_hat[None] - world.beacons, axis=-1)
     n_near = jnp.sum(world.beacon_mask & (d < perc.s_max + radius))
     lip = (perc.sigma_max - perc.sigma_min) / S_THRES * n_near / perc.s_max
     return jnp.minimum(ring_max + lip * radius * ring_covering_radius(), perc.sigma_max)

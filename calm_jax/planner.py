@@ -29,8 +29,8 @@ def route_length(route):
 def route_progress(p, route):
     """Arclength s of the point of the route closest to p; p (2,) -> ()."""
     a, d, length, cum = _segments(route)
-    t = jnp.clip(jnp.sum((p - a) * d, -1) / jnp.maximum(length**2, 1e-12), 0.0, 1.0)
-    dist2 = jnp.sum((a + t[:, None] * d - p) ** 2, -1)
+    t = jnp.clip(jnp.sum((p[None] - a) * d, -1) / jnp.maximum(length**2, 1e-12), 0.0, 1.0)
+    dist2 = jnp.sum((a + t[:, None] * d - p[None]) ** 2, -1)
     dist2 = jnp.where(length > 1e-9, dist2, jnp.inf)
     i = jnp.argmin(dist2)
     return cum[i] + t[i] * length[i]

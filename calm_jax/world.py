@@ -196,8 +196,23 @@ WORLD_BUILDERS = {
 
 
 def build_world(world_conf) -> World:
-    """Build the (unpadded) world a config names."""
-    return WORLD_BUILDERS[world_conf.name](world_conf)
+    """Build the (unpadded) world a config names, with its start/goal overrides applied (the
+    route's first/last waypoints move with them)."""
+    world = WORLD_BUILDERS[world_conf.name](world_conf)
+    route = np.array(world.route)
+    for name in ("start", "goal"):
+        value = getattr(world_conf, name, None)
+        if value is None:
+            continue
+        if len(value) != 2:
+            raise ValueError(f"world.{name} = {list(value)!r}: needs two coordinates [x, y]")
+        p = np.asarray(value, dtype=route.dtype)
+        if name == "start":
+            route[0] = p
+        else:  # the goal and its padding copies
+            route[np.all(route == route[-1], axis=-1)] = p
+        world = dataclasses.replace(world, **{name: jnp.asarray(p)})
+    return dataclasses.replace(world, route=jnp.asarray(route))
 
 
 def geometry_problems(world: World) -> list[str]:

@@ -1,0 +1,67 @@
+"""Config validation: clear errors naming field and value, before any compilation."""
+
+import subprocess
+import sys
+
+import pytest
+
+from calm_jax import config as C
+from calm_jax import sweep
+
+
+@pytest.mark.parametrize("changes, field", [
+    ({"world.obstacle_radius": -1.0}, "world.obstacle_radius"),
+    ({"perception.sigma_min": 0.5}, "perception.sigma_min"),
+    ({"robot.name": "r9"}, "robot.name"),
+    ({"world.name": "moon"}, "world.name"),
+    ({"supervisor.betas": [100.0, 50.0, 60.0, 80.0]}, "supervisor.betas"),
+    ({"supervisor.betas": [0.0, 50.0, 60.0, 80.0]}, "supervisor.betas"),
+    ({"supervisor.v_maxs": [1.0, 0.5, 0.6, 0.7]}, "supervisor.v_maxs"),
+    ({"supervisor.h_rel": 0.1}, "supervisor.h_rel"),
+    ({"supervisor.eta_rel": 0.06}, "supervisor.eta_rel"),
+    ({"supervisor.T": 0}, "supervisor.T"),
+    ({"supervisor.T": 500}, "supervisor.T"),
+    ({"supervisor.T_hold": 0}, "supervisor.T_hold"),
+    ({"sim.dt": 0.0}, "sim.dt"),
+    ({"robot.gamma": -1.0}, "robot.gamma"),
+    ({"seeds": 0}, "seeds"),
+    ({"world.start": [4.0, 2.5]}, "world.start"),  # inside the first opening's upper circle
+    ({"world.goal": [40.0, 0.0]}, "world.goal"),  # outside the workspace
+])
+def test_bad_values_name_the_field_and_value(changes, field):
+    cfg = C.replace(C.Config(), **changes)
+    with pytest.raises(C.ConfigError) as e:
+        C.validate(cfg)
+    assert any(p.startswith(field) for p in e.value.problems), e.value.problems
+
+
+def test_start_inside_an_obstacle_is_reported_with_its_geometry():
+    from calm_jax.world import geometry_problems, make_world
+
+    w = make_world([(0.0, 0.0)], [1.0], [(1.0, 1.0)], (-5, -5), (5, 5), (0.5, 0.0), (4, 4),
+                   [(0.5, 0.0), (4, 4)])
+    probs = geometry_problems(w)
+    assert len(probs) == 1 and probs[0].startswith("world.start") and "inside obstacle 0" in probs[0]
+
+
+def test_invalid_job_does_not_stop_the_others():
+    cfgs = [C.replace(C.Config(), **{"sim.horizon": 0.1}),
+            C.replace(C.Config(), **{"sim.horizon": 0.1, "perception.sigma_min": 0.5})]
+    ok, bad = sweep.run_configs(cfgs)
+    assert ok.error is None and ok.metrics["world"] == "gap"
+    assert isinstance(bad.error, C.ConfigError) and bad.metrics is None
+
+
+@pytest.mark.parametrize("arg, field", [
+    ("perception.sigma_min=0.5", "perception.sigma_min = 0.5"),
+    ("robot.name=r9", "robot.name = 'r9'"),
+])
+def test_cli_exits_nonzero_with_a_one_line_error(tmp_path, arg, field):
+    """The CLI stops before compiling anything: exit code 2 and one line per problem."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "calm_jax.cli", arg, f"hydra.run.dir={tmp_path}"],
+        capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("calm-jax: config error:")]
+    assert len(lines) == 1 and field in lines[0], proc.stderr
+    assert not (tmp_path / "metrics.json").exists()

@@ -1,0 +1,95 @@
+"""The batched rollout: smoke checks for every scenario, determinism across batching, one
+compilation per static shape, and the paper's qualitative Gap-world result."""
+
+import math
+
+import numpy as np
+import pytest
+
+from calm_jax import config as C
+from calm_jax import sweep
+from calm_jax.rollout import TRACES
+
+SHORT = {"sim.horizon": 0.4, "sim.record": True}
+
+
+def _cfg(**changes):
+    return C.replace(C.Config(), **changes)
+
+
+def _check_finite_metrics(m):
+    for k in sweep.METRIC_KEYS:
+        assert k in m
+        v = m[k]
+        assert v is None or isinstance(v, bool) or math.isfinite(v), (k, v)
+
+
+@pytest.fixture(scope="module")
+def scenarios():
+    cfgs = [_cfg(**SHORT, **{"world.name": w, "robot.name": r})
+            for w in ("gap", "cluttered") for r in ("r0", "r1", "r2")]
+    return cfgs, sweep.run_configs(cfgs)
+
+
+def test_every_scenario_runs_with_finite_values(scenarios):
+    cfgs, res = scenarios
+    n = round(0.4 / 0.02)
+    for cfg, r in zip(cfgs, res, strict=True):
+        assert r.error is None
+        _check_finite_metrics(r.metrics)
+        assert r.metrics["world"] == cfg.world.name and r.metrics["robot"] == cfg.robot.name
+        rec = r.records
+        assert rec["x"].shape == (n, 2) and rec["env"].shape[0] == n
+        for k, v in rec.items():
+            assert np.all(np.isfinite(np.asarray(v, dtype=float))), k
+
+
+def test_one_compilation_for_equal_shapes(scenarios):
+    """Different data (robot, seed, noise, gamma, supervisor) never recompiles."""
+    before = TRACES["batch_rollout"]
+    cfgs = [_cfg(**SHORT, **{"world.name": w, "robot.name": r, "seed": 7,
+                             "perception.sigma_max": 0.15, "robot.gamma": 2.0,
+                             "supervisor.T": 50})
+            for w in ("gap", "cluttered") for r in ("r2", "r0", "r1")]
+    res = sweep.run_configs(cfgs)
+    assert all(r.error is None for r in res)
+    assert TRACES["batch_rollout"] == before
+
+
+def test_metrics_are_bit_identical_alone_and_in_a_batch_of_64():
+    base = {"sim.horizon": 2.0}
+    alone = sweep.run_configs([_cfg(**base, seed=5, **{"robot.name": "r2"})])[0].metrics
+    batch = [_cfg(**base, seed=s, **{"robot.name": ("r0", "r1", "r2")[s % 3]})
+             for s in range(64)]
+    batch[37] = _cfg(**base, seed=5, **{"robot.name": "r2"})
+    inside = sweep.run_configs(batch)[37].metrics
+    assert alone == inside
+    # the same run as one row of a vectorised seed axis (seeds 3..6) of another job
+    job = sweep.run_configs([_cfg(**base, seed=3, seeds=4, **{"robot.name": "r2"})])[0]
+    row = job.metrics["seeds"][2]
+    assert row == {k: alone[k] for k in row}
+
+
+@pytest.fixture(scope="module")
+def gap_e1():
+    cfgs = [_cfg(**{"robot.name": r, "seed": s}) for r in ("r0", "r1", "r2") for s in range(3)]
+    before = TRACES["batch_rollout"]
+    res = sweep.run_configs(cfgs)
+    return {(c.robot.name, c.seed): r.metrics for c, r in zip(cfgs, res, strict=True)}, \
+        TRACES["batch_rollout"] - before
+
+
+def test_gap_world_paper_result(gap_e1):
+    """Paper defaults (sigma_max = 0.1), 3 seeds, R0/R1/R2 in ONE compiled call: R0 and R1
+    deadlock before the goal, R2 reaches it, no collision; c_eff R2 < R1 < R0 and R2 cuts
+    c_eff by >= 50 % relative to R0."""
+    m, n_compiles = gap_e1
+    assert n_compiles <= 1
+    for (robot, _), r in m.items():
+        assert not r["collided"] and r["min_true_h"] > 0
+        assert r["reached_goal"] == (robot == "r2")
+        if robot != "r2":
+            assert "deadlocked" in r["status"]
+    c = {rb: np.mean([m[(rb, s)]["c_eff"] for s in range(3)]) for rb in ("r0", "r1", "r2")}
+    assert c["r2"] < c["r1"] < c["r0"]
+    assert 1 - c["r2"] / c["r0"] >= 0.5

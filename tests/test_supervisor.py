@@ -1,0 +1,64 @@
+"""Risk-aware percentile supervisor (Definition 3): invariants over random input streams."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from calm_jax import supervisor as sup
+
+
+def _params(n_levels, T, hold):
+    f = lambda v: jnp.asarray(v, jnp.float64)  # noqa: E731
+    return sup.SupervisorParams(
+        betas=f(np.linspace(40, 100, n_levels)), v_maxs=f(np.linspace(0.5, 1.0, n_levels)),
+        window=jnp.asarray(T, jnp.int32), hold=jnp.asarray(hold, jnp.int32),
+        eta_rel=f(0.02), eta_up=f(0.05), h_rel=f(0.02), h_up=f(0.06))
+
+
+@jax.jit
+def _run(sp, d_prog, h_hat):
+    def step(state, inp):
+        dp, hh = inp
+        new, switched = sup.step(state, sp, dp, hh)
+        pi = sup.progress_window(new, sp.window)
+        return new, (new.level, switched, pi, state.level, state.tau)
+
+    return jax.lax.scan(step, sup.init_state(sp, jnp.float64), (d_prog, h_hat))[1]
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n_levels=st.integers(1, 5), T=st.integers(1, 128),
+       hold=st.integers(1, 40))
+def test_supervisor_invariants(seed, n_levels, T, hold):
+    rng = np.random.default_rng(seed)
+    n = 400
+    d_prog = jnp.asarray(rng.choice([0.0, 0.002, 0.02], size=n))
+    h_hat = jnp.asarray(rng.choice([-0.1, 0.01, 0.04, 0.2], size=n))
+    sp = _params(n_levels, T, hold)
+    level, switched, pi, prev, tau = (np.asarray(a) for a in _run(sp, d_prog, h_hat))
+    assert level.min() >= 0 and level.max() <= n_levels - 1  # stays within 1..L
+    assert np.all(np.abs(np.diff(np.concatenate([[n_levels - 1], level]))) <= 1)  # one level
+    sw = np.flatnonzero(switched)
+    assert np.all(np.diff(sw) >= hold)  # never twice within T_hold steps
+    down = switched & (level < prev)
+    hh = np.asarray(h_hat)
+    assert np.all((pi[down] < 0.02) & (hh[down] < 0.02))  # relax needs both below thresholds
+    up = switched & (level > prev)
+    assert np.all((pi[up] > 0.05) & (hh[up] > 0.06))
+    # Pi_T is the progress over the last min(T, t) steps
+    cum = np.cumsum(np.asarray(d_prog))
+    t = np.arange(1, n + 1)
+    lag = np.minimum(T, t)
+    ref = cum - np.where(t - lag > 0, cum[np.maximum(t - lag - 1, 0)], 0.0)
+    assert np.allclose(pi, ref)
+
+
+def test_supervisor_relaxes_when_stuck_and_climbs_back():
+    sp = _params(4, 5, 5)
+    stuck = 60
+    d_prog = jnp.asarray([0.0] * stuck + [0.02] * 100)
+    h_hat = jnp.asarray([0.0] * stuck + [0.3] * 100)
+    level = np.asarray(_run(sp, d_prog, h_hat)[0])
+    assert level[stuck - 1] == 0 and level[-1] == 3
