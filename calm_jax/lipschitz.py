@@ -118,7 +118,8 @@ def build_tables(key, world: World, cell: float = 0.5, n_pairs: int = 64, *,
     nx, ny = grid_shape(world, cell)
     kg, kp = jax.random.split(key)
     ix, iy = jnp.meshgrid(jnp.arange(nx), jnp.arange(ny), indexing="ij")
-    corners = world.lo[None, None] + cell * jnp.stack([ix, iy], -1).astype(world.lo.dtype)  # (nx, ny, 2)
+    cell_index = jnp.stack([ix, iy], -1).astype(world.lo.dtype)
+    corners = world.lo[None, None] + cell * cell_index  # (nx, ny, 2)
     u = jax.random.uniform(kp, (nx, ny, n_pairs, 2, 2), dtype=world.lo.dtype)
     pts = corners[:, :, None, None, :] + cell * u  # (nx, ny, N, 2 points, 2)
     radius_b = world.barrier_radii

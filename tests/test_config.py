@@ -41,7 +41,8 @@ def test_start_inside_an_obstacle_is_reported_with_its_geometry():
     w = make_world([(0.0, 0.0)], [1.0], [(1.0, 1.0)], (-5, -5), (5, 5), (0.5, 0.0), (4, 4),
                    [(0.5, 0.0), (4, 4)])
     probs = geometry_problems(w)
-    assert len(probs) == 1 and probs[0].startswith("world.start") and "inside obstacle 0" in probs[0]
+    assert len(probs) == 1 and probs[0].startswith("world.start")
+    assert "inside obstacle 0" in probs[0]
 
 
 def test_invalid_job_does_not_stop_the_others():

@@ -56,4 +56,5 @@ def test_estimate_noise_statistics_and_truncation():
     assert np.allclose(err.std(0), float(sig[0]), rtol=0.03)
     assert np.allclose(err.mean(0), 0.0, atol=4 * float(sig[0]) / np.sqrt(20000) * 1.5)
     xt, _ = jax.vmap(lambda k: estimate(k, x, world, _perc(trunc=3.0)))(keys)
-    assert float(np.linalg.norm(np.asarray(xt) - np.asarray(x), axis=-1).max()) <= 3 * float(sig[0]) + 1e-12
+    err_t = np.linalg.norm(np.asarray(xt) - np.asarray(x), axis=-1)
+    assert float(err_t.max()) <= 3 * float(sig[0]) + 1e-12
