@@ -195,30 +195,53 @@ def run_configs(cfgs: list[Any], *, progress: Callable[[str], None] | None = Non
     return results
 
 
-def _run_group(members, results, say, gi, n_groups):
+@dataclasses.dataclass
+class Group:
+    """Everything one compiled call needs: stacked worlds and tables, per-run parameters,
+    the static signature, and which (job index, seed) each run belongs to."""
+
+    worlds: World
+    tables: Any
+    params: list[RunParams]
+    static: Static
+    runs: list[tuple[int, int]]
+
+
+def build_group(members: list[tuple[int, C.Config]]) -> Group:
+    """Worlds (padded to a common shape), their tables (built once per distinct world) and the
+    runs of validated jobs that share a static signature (host-side)."""
     cfg0 = members[0][1]
     wkeys = list(dict.fromkeys(_world_key(c.world) for _, c in members))
     raw = [build_world(C.WorldConf(**dict(k))) for k in wkeys]
     n_obs = max(w.n_obstacles for w in raw)
     n_b = max(w.beacons.shape[0] for w in raw)
     n_r = max(w.route.shape[0] for w in raw)
-    t0 = time.perf_counter()
     built = [_world_and_tables(k, n_obs, n_b, n_r) for k in wkeys]
     nx = max(t.slopes.shape[0] for _, t in built)
     ny = max(t.slopes.shape[1] for _, t in built)
-    worlds: World = stack_worlds([w for w, _ in built])
-    tables = stack_tables([_pad_grid(t, nx, ny) for _, t in built])
-    say(f"group {gi + 1}/{n_groups}: {len(wkeys)} world(s) and Lipschitz tables ready in "
-        f"{time.perf_counter() - t0:.1f} s")
-    runs = []  # (job index, seed)
-    params = []
+    runs, params = [], []
     for j, cfg in members:
         wi = wkeys.index(_world_key(cfg.world))
         for s in range(cfg.seed, cfg.seed + cfg.seeds):
             runs.append((j, s))
             params.append(_run_params(cfg, s, wi))
     window = window_size(cfg0.world.cell, max(_half_width(c) for _, c in members))
-    st = _static(cfg0, window)
+    return Group(worlds=stack_worlds([w for w, _ in built]),
+                 tables=stack_tables([_pad_grid(t, nx, ny) for _, t in built]),
+                 params=params, static=_static(cfg0, window), runs=runs)
+
+
+def stack_params(params: list[RunParams]) -> RunParams:
+    """Stack per-run parameters along a leading batch axis."""
+    return jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs)), *params)
+
+
+def _run_group(members, results, say, gi, n_groups):
+    t0 = time.perf_counter()
+    g = build_group(members)
+    say(f"group {gi + 1}/{n_groups}: {g.tables.slopes.shape[0]} world(s) and Lipschitz tables "
+        f"ready in {time.perf_counter() - t0:.1f} s")
+    worlds, tables, params, st, runs = g.worlds, g.tables, g.params, g.static, g.runs
     fn = batch_rollout(st)
     n = len(params)
     chunk = min(n, MAX_CHUNK)
@@ -226,7 +249,7 @@ def _run_group(members, results, say, gi, n_groups):
     for lo in range(0, n, chunk):
         part = params[lo:lo + chunk]
         part += [part[-1]] * (chunk - len(part))  # pad the last chunk: same shape, no recompile
-        batch = jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs)), *part)
+        batch = stack_params(part)
         t0 = time.perf_counter()
         m, rec = fn(worlds, tables, batch)
         m = jax.device_get(m)

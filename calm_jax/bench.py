@@ -1,0 +1,120 @@
+"""``calm-jax-bench``: throughput of the jitted batched rollout and of the filter alone.
+
+Compile seconds are timed separately (``lower().compile()``); run seconds are medians over
+repeats after ``block_until_ready``. Peak memory is the process's peak resident set size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import resource
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from calm_jax import config as C
+from calm_jax import sweep
+from calm_jax.filter import safety_filter
+from calm_jax.results import write_json
+
+
+def peak_rss_mib() -> float:
+    """Peak resident memory of this process so far [MiB] (Linux ru_maxrss is in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _timed(fn, *args, repeats: int):
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def bench_rollout(world: str, robot: str, batch: int, steps: int, repeats: int) -> dict:
+    """Robot-steps per second of one robot variant in one world at one batch size."""
+    cfg = C.validate(C.replace(C.Config(), **{"world.name": world, "robot.name": robot,
+                                              "sim.horizon": steps * 0.02}))
+    members = [(i, C.replace(cfg, seed=i)) for i in range(batch)]
+    g = sweep.build_group(members)
+    params = sweep.stack_params(g.params)
+    fn = sweep.batch_rollout(g.static)
+    t0 = time.perf_counter()
+    compiled = fn.lower(g.worlds, g.tables, params).compile()
+    compile_s = time.perf_counter() - t0
+    run_s = _timed(compiled, g.worlds, g.tables, params, repeats=repeats)
+    return {"world": world, "robot": robot, "batch": batch, "steps": g.static.n_steps,
+            "compile_s": compile_s, "run_s": run_s,
+            "robot_steps_per_s": batch * g.static.n_steps / run_s,
+            "peak_rss_mib": peak_rss_mib()}
+
+
+def bench_filter(k: int, batch: int, repeats: int, top_k: int = 4) -> dict:
+    """Filter solves per second for K constraint rows (b = 0 and b > 0) at one batch size."""
+    rng = np.random.default_rng(0)
+    th = rng.uniform(0, 2 * np.pi, (batch, k))
+    G = jnp.asarray(np.stack([np.cos(th), np.sin(th)], -1))
+    c = jnp.asarray(rng.uniform(-1.0, 0.3, (batch, k)))
+    u_nom = jnp.asarray(rng.uniform(-1, 1, (batch, 2)))
+    out = {"K": k, "batch": batch}
+    for name, b in (("b0", None), ("b_pos", jnp.asarray(rng.uniform(0, 0.3, (batch, k))))):
+        fn = jax.jit(jax.vmap(lambda u, g, cc, bb: safety_filter(u, g, cc, 1.0, bb,
+                                                                  top_k=min(top_k, k))))
+        args = (u_nom, G, c, b if b is not None else jnp.zeros_like(c))
+        if b is None:
+            fn = jax.jit(jax.vmap(lambda u, g, cc, _: safety_filter(u, g, cc, 1.0,
+                                                                     top_k=min(top_k, k))))
+        t0 = time.perf_counter()
+        compiled = fn.lower(*args).compile()
+        out[f"{name}_compile_s"] = time.perf_counter() - t0
+        run = _timed(compiled, *args, repeats=repeats)
+        out[f"{name}_solves_per_s"] = batch / run
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="calm-jax-bench", description=__doc__)
+    ap.add_argument("--batches", default="1,64,1024,8192")
+    ap.add_argument("--robots", default="r0,r1,r2")
+    ap.add_argument("--worlds", default="gap")
+    ap.add_argument("--steps", type=int, default=250, help="horizon in steps per run")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--filter-k", default="2,8,30", help="K values for the filter-alone mode")
+    ap.add_argument("--filter-batch", type=int, default=1024)
+    ap.add_argument("--json", default=None, help="write all figures to this JSON file")
+    a = ap.parse_args(argv)
+    rows, frows = [], []
+    print(f"{'world':<10}{'robot':<6}{'batch':>7}{'compile s':>11}{'run s':>9}"
+          f"{'M steps/s':>11}{'peak MiB':>10}")
+    for world in a.worlds.split(","):
+        for robot in a.robots.split(","):
+            for batch in (int(b) for b in a.batches.split(",")):
+                r = bench_rollout(world, robot, batch, a.steps, a.repeats)
+                rows.append(r)
+                print(f"{world:<10}{robot:<6}{batch:>7}{r['compile_s']:>11.2f}"
+                      f"{r['run_s']:>9.3f}{r['robot_steps_per_s'] / 1e6:>11.3f}"
+                      f"{r['peak_rss_mib']:>10.0f}", flush=True)
+    if a.filter_k:
+        print(f"\nfilter alone, batch {a.filter_batch}, top_k 4:")
+        print(f"{'K':>4}{'b=0 M solves/s':>16}{'b>0 M solves/s':>16}")
+        for k in (int(x) for x in a.filter_k.split(",")):
+            f = bench_filter(k, a.filter_batch, a.repeats)
+            frows.append(f)
+            print(f"{k:>4}{f['b0_solves_per_s'] / 1e6:>16.3f}"
+                  f"{f['b_pos_solves_per_s'] / 1e6:>16.3f}", flush=True)
+    if a.json:
+        write_json(a.json, {
+            "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                        "cpu_count": __import__("os").cpu_count(), "python": sys.version},
+            "jax": jax.__version__, "backend": jax.default_backend(),
+            "devices": [str(d) for d in jax.devices()], "rollout": rows, "filter": frows})
+
+
+if __name__ == "__main__":
+    main()

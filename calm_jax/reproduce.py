@@ -1,0 +1,248 @@
+"""``calm-jax-reproduce --out DIR``: the paper's experiments E1-E3 in one batched call, with
+Tables I-VIII (Markdown and CSV), Figures 9-12 (PNG) and ``report.md`` beside the paper's
+numbers. Jobs are composed from ``conf/experiment/e*.yaml`` exactly as ``calm-jax -m
++experiment=eN`` would compose them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import time
+from pathlib import Path
+
+import numpy as np
+
+from calm_jax import config as C
+from calm_jax import plots, sweep
+from calm_jax.perception import Perception
+from calm_jax.results import write_atomic, write_json
+from calm_jax.world import build_world
+
+EXPERIMENTS = ("e1", "e2", "e3")
+E2_PARAMS = (("T", "II"), ("T_hold", "III"), ("eta_rel", "IV"), ("eta_up", "V"),
+             ("h_rel", "VI"), ("h_up", "VII"))
+
+PAPER_TABLE_I = {  # (world, robot) -> (c_eff, % CBF, |du| / N)
+    ("gap", "r0"): (0.97, 55.7, 0.56), ("gap", "r1"): (0.45, 30.6, 0.47),
+    ("gap", "r2"): (0.34, 36.5, 0.47), ("cluttered", "r0"): (1.08, 83.3, 0.46),
+    ("cluttered", "r1"): (0.41, 83.1, 0.34), ("cluttered", "r2"): (0.34, 77.4, 0.30)}
+PAPER_E2 = {  # param -> (values, t_goal, switches, mean beta)
+    "T": ([1, 5, 25, 50, 75, 100], [35.02, 35.02, 36.72, 39.36, 39.40, 40.48],
+          [23, 23, 10, 8, 8, 8], [91.29, 92.88, 94.79, 94.82, 94.69, 93.90]),
+    "T_hold": ([1, 5, 25, 50, 75, 100], [35.02, 35.02, 38.52, 42.42, 42.90, 43.68],
+               [56, 23, 13, 8, 5, 5], [93.63, 92.88, 89.38, 88.86, 86.78, 85.50]),
+    "eta_rel": ([0.01, 0.02, 0.03, 0.04, 0.05], [35.74, 35.02, 35.02, 35.02, 35.02],
+                [21, 23, 23, 25, 24], [92.88, 92.88, 92.71, 92.63, 92.54]),
+    "eta_up": ([0.03, 0.05, 0.07, 0.09, 0.11], [35.74, 35.02, 35.74, 35.74, 35.74],
+               [23, 23, 19, 18, 18], [93.06, 92.88, 92.67, 91.99, 91.72]),
+    "h_rel": ([0.01, 0.02, 0.03, 0.04, 0.05], [35.02, 35.02, 35.74, 34.40, 34.40],
+              [21, 23, 21, 31, 31], [92.94, 92.88, 92.79, 92.90, 92.69]),
+    "h_up": ([0.04, 0.06, 0.08, 0.10, 0.12], [35.74, 35.02, 35.74, 35.02, 35.02],
+             [23, 23, 13, 11, 11], [93.01, 92.88, 92.69, 92.47, 92.32])}
+PAPER_E3 = {0.1: 0.34, 0.15: 0.51, 0.2: 0.65}
+
+
+def experiment_jobs(name: str) -> list[tuple[list[str], object]]:
+    """(overrides, composed DictConfig) of every job of ``conf/experiment/<name>.yaml``."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.plugins import Plugins
+    from hydra.plugins.sweeper import Sweeper
+
+    from calm_jax.cli import CONF_DIR
+
+    C.register_configs()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        base = [f"+experiment={name}"]
+        hc = compose(config_name="config", overrides=base, return_hydra_config=True)
+        # the class as Hydra's plugin scan loaded it (a plain import would see other bases)
+        sweeper_cls = next(c for c in Plugins.instance().discover(Sweeper)
+                           if c.__name__ == "CalmSweeper")
+        sw = sweeper_cls(params=hc.hydra.sweeper.params,
+                         one_at_a_time=hc.hydra.sweeper.get("one_at_a_time"))
+        jobs = sw.job_list([])
+        return [(job, compose(config_name="config", overrides=base + job + ["sim.record=true"]))
+                for job in jobs]
+
+
+def _fmt(v, nd=2):
+    if v is None:
+        return "—"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    return str(v)
+
+
+def write_table(out: Path, stem: str, header: list[str], rows: list[list], caption: str) -> str:
+    """Write <stem>.md and <stem>.csv atomically; -> the Markdown text."""
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(header)
+    w.writerows([["" if v is None else v for v in r] for r in rows])
+    write_atomic(out / f"{stem}.csv", buf.getvalue().encode())
+    md = [f"**{caption}**", "", "| " + " | ".join(header) + " |",
+          "|" + "---|" * len(header)]
+    md += ["| " + " | ".join(_fmt(v) for v in r) + " |" for r in rows]
+    text = "\n".join(md) + "\n"
+    write_atomic(out / f"{stem}.md", text.encode())
+    return text
+
+
+def _mean(vals):
+    vals = [v for v in vals if v is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def table_e1(out, e1):
+    header = ["metric"] + [f"{w} {r.upper()}" for w in ("gap", "cluttered")
+                           for r in ("r0", "r1", "r2")]
+    keys = [("c_eff [m]", "c_eff", 1), ("% CBF", "cbf_active_frac", 100),
+            ("mean ‖Δu‖ per intervention", "mean_intervention", 1),
+            ("reached goal (of 3)", "reached_goal", None), ("collisions", "collided", None),
+            ("t_goal [s]", "t_goal", 1), ("min true h [m]", "min_true_h", 1)]
+    rows, paper = [], []
+    for label, key, scale in keys:
+        row = [label]
+        for w in ("gap", "cluttered"):
+            for r in ("r0", "r1", "r2"):
+                ms = [m for (ww, rr, _), m in e1.items() if ww == w and rr == r]
+                vals = [m[key] for m in ms]
+                if scale is None:
+                    row.append(int(sum(bool(v) for v in vals)))
+                elif key == "min_true_h":
+                    row.append(min(vals))
+                else:
+                    v = _mean(vals)
+                    row.append(None if v is None else v * scale)
+        rows.append(row)
+    for i, label in enumerate(("paper c_eff [m]", "paper % CBF", "paper mean ‖Δu‖")):
+        paper.append([label] + [PAPER_TABLE_I[(w, r)][i] for w in ("gap", "cluttered")
+                                for r in ("r0", "r1", "r2")])
+    return write_table(out, "table1_e1", header, rows + paper,
+                       "Table I - E1: overall performance (mean over 3 seeds; paper rows below)")
+
+
+def tables_e2(out, e2):
+    texts = []
+    for param, roman in E2_PARAMS:
+        vals, pt, ps, pb = PAPER_E2[param]
+        header = [param] + [str(v) for v in vals]
+        ours = {v: e2.get((param, v)) for v in vals}
+
+        def row(label, key, ours=ours, vals=vals):
+            return [label] + [None if ours[v] is None or ours[v].get("error")
+                              else ours[v][key] for v in vals]
+
+        rows = [row("t_goal [s]", "t_goal"), row("N_switches", "n_switches"),
+                row("mean beta", "mean_beta"),
+                ["status"] + [("invalid: " + ours[v]["error"]) if ours[v] and ours[v].get("error")
+                              else ", ".join(ours[v]["status"]) for v in vals],
+                ["paper t_goal [s]"] + pt, ["paper N_switches"] + ps, ["paper mean beta"] + pb]
+        texts.append(write_table(out, f"table{roman.lower()}_e2_{param}", header, rows,
+                                 f"Table {roman} - E2: sensitivity to {param} (R2, Gap, seed 0)"))
+    return texts
+
+
+def table_e3(out, e3):
+    sig = sorted(e3)
+    rows = [["c_eff [m]"] + [e3[s]["c_eff"] for s in sig],
+            ["reached goal"] + [e3[s]["reached_goal"] for s in sig],
+            ["mean margin M [m]"] + [e3[s]["mean_margin"] for s in sig],
+            ["paper c_eff [m]"] + [PAPER_E3.get(s) for s in sig]]
+    return write_table(out, "table8_e3", ["sigma_max"] + [str(s) for s in sig], rows,
+                       "Table VIII - E3: effect of sigma_max (R2, Gap, seed 0)")
+
+
+def _trace(rec, key):
+    alive = np.asarray(rec["alive"])
+    y = np.asarray(rec[key])[alive]
+    return np.arange(len(y)) * 0.02, y
+
+
+def figures(out, recs, e3_recs, worlds, perc):
+    paths = []
+    traj = {w: {r: np.asarray(rec["x"])[np.asarray(rec["alive"])] for (ww, r), rec in
+                recs.items() if ww == w} for w in worlds}
+    paths.append(plots.fig_worlds(worlds, perc, out / "fig9_worlds.png", traj))
+    panels = {f"{w} world (seed 0)": {r.upper(): _trace(recs[(w, r)], "margin")
+                                      for r in ("r0", "r1", "r2")} for w in worlds}
+    paths.append(plots.fig_traces(panels, r"margin $M(\hat x)$ [m]", out / "fig10_margins.png",
+                                  "Fig. 10 - E1: safety margin of the most binding obstacle"))
+    panels = {}
+    for s, rec in sorted(e3_recs.items()):
+        t, est = _trace(rec, "sigma_star")
+        _, true = _trace(rec, "sigma_true")
+        panels[f"sigma_max = {s}"] = {r"estimated $\tilde\sigma^*(\hat x)$": (t, est),
+                                      r"true $\sigma(x)$": (t, true)}
+    paths.append(plots.fig_traces(panels, "noise [m]", out / "fig11_noise.png",
+                                  "Fig. 11 - E3: estimated vs true noise (R2, Gap)"))
+    lines = {f"sigma_max = {s}": _trace(rec, "margin") for s, rec in sorted(e3_recs.items())}
+    paths.append(plots.fig_traces({"Gap world, R2, seed 0": lines}, r"margin $M(\hat x)$ [m]",
+                                  out / "fig12_margins_sigma.png",
+                                  "Fig. 12 - E3: safety margin for each sigma_max"))
+    return paths
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="calm-jax-reproduce", description=__doc__)
+    ap.add_argument("--out", default="calm_jax_results", help="output folder")
+    a = ap.parse_args(argv)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    say = sweep.default_progress
+    jobs = []
+    for e in EXPERIMENTS:
+        ej = experiment_jobs(e)
+        say(f"{e}: {len(ej)} jobs composed from conf/experiment/{e}.yaml")
+        jobs += [(e, ov, cfg) for ov, cfg in ej]
+    compiles = sweep.compile_count()
+    results = sweep.run_configs([cfg for _, _, cfg in jobs], progress=say)
+    compiles = sweep.compile_count() - compiles
+    e1, e2, e3, recs, e3_recs, all_metrics = {}, {}, {}, {}, {}, []
+    for (e, ov, raw), res in zip(jobs, results, strict=True):
+        cfg = C.to_config(raw)
+        m = res.metrics if res.error is None else {"error": "; ".join(res.error.problems)}
+        all_metrics.append({"experiment": e, "overrides": ov, **m})
+        if e == "e1" and res.error is None:
+            e1[(cfg.world.name, cfg.robot.name, cfg.seed)] = m
+            if cfg.seed == 0:
+                recs[(cfg.world.name, cfg.robot.name)] = res.records
+        elif e == "e2":
+            key = ov[0].split("=")[0].split(".")[-1]
+            e2[(key, float(ov[0].split("=")[1]) if "." in ov[0].split("=")[1]
+                else int(ov[0].split("=")[1]))] = m
+        elif e == "e3" and res.error is None:
+            e3[cfg.perception.sigma_max] = m
+            e3_recs[cfg.perception.sigma_max] = res.records
+    run_s = time.perf_counter() - t0
+    say(f"ran {len(jobs)} jobs in {run_s:.1f} s with {compiles} compilation(s); writing outputs")
+    write_json(out / "metrics.json", all_metrics)
+    base = C.Config()
+    worlds = {w: build_world(C.replace(base, **{"world.name": w}).world)
+              for w in ("gap", "cluttered")}
+    pe = base.perception
+    perc = Perception(*(np.float64(v) for v in (pe.sigma_min, pe.sigma_max, pe.s_max,
+                                                 pe.confidence, pe.noise_trunc)))
+    tables = [table_e1(out, e1), *tables_e2(out, e2), table_e3(out, e3)]
+    figs = figures(out, recs, e3_recs, worlds, perc)
+    total = time.perf_counter() - t0
+    counts = ", ".join(f"{e}: {sum(j[0] == e for j in jobs)}" for e in EXPERIMENTS)
+    report = ["# calm-jax reproduction of CALM-CBF (E1-E3)", "",
+              f"{len(jobs)} jobs ({counts}) in one batched call: {compiles} compilation(s), "
+              f"{run_s:.1f} s for the runs, "
+              f"{total:.1f} s in all. Paper values are shown beside ours; see README "
+              "'Reproduction' for how our model differs.", ""]
+    for t in tables:
+        report += [t, ""]
+    for p in figs:
+        report += [f"![{p.stem}]({p.name})", ""]
+    write_atomic(out / "report.md", "\n".join(report).encode())
+    say(f"done in {total:.1f} s: {out / 'report.md'}")
+
+
+if __name__ == "__main__":
+    main()
