@@ -8,6 +8,8 @@ defaults:
   - supervisor: default
   - sim: default
   - _self_
+  - override hydra/launcher: batched  # a sweep (-m) = one batched rollout (hydra_plugins/)
+  - override hydra/sweeper: calm  # basic sweeper + hydra.sweeper.one_at_a_time (E2)
 
 seed: 0
 seeds: 1

@@ -1,0 +1,277 @@
+"""``hydra/launcher=batched``: run a whole Hydra sweep of calm_jax jobs as batched rollouts.
+
+``launch`` composes every job's config exactly as Hydra's BasicLauncher does, hands all the
+calm_jax job configs at once to :func:`calm_jax.sweep.precompute` (validation, grouping by static
+signature, ONE jit-compiled vmapped rollout per group), then runs each job through Hydra's own
+:func:`hydra.core.utils.run_job`, so every job folder still gets ``.hydra/``, its log and
+``metrics.json``, callbacks run, and the returned ``JobReturn`` objects are the usual ones (an
+invalid job is FAILED with its ConfigError, the others COMPLETED). The task function picks its
+precomputed result up by its resolved config (``calm_jax.sweep.take_precomputed``).
+
+After the jobs it writes ``summary.csv`` at ``hydra.sweep.dir`` (one row per job, atomically)
+and logs how many compilations of the batched rollout the sweep made and its wall time.
+
+Configs that are not calm_jax configs (Hydra's own launcher test suites, other apps) are not
+precomputed: their task function just runs, as with the basic launcher.
+
+This module is imported by Hydra's plugin scan, so jax and calm_jax are imported lazily.
+"""
+
+# no `from __future__ import annotations`: Hydra's plugin scan executes this module before
+# it is in sys.modules, and dataclasses cannot resolve string annotations then.
+import copy
+import csv
+import io
+import logging
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+from hydra.core.hydra_config import HydraConfig
+from hydra.core.utils import (
+    JobReturn,
+    JobStatus,
+    configure_log,
+    filter_overrides,
+    run_job,
+    setup_globals,
+)
+from hydra.plugins.launcher import Launcher
+from hydra.types import HydraContext, TaskFunction
+from omegaconf import DictConfig, OmegaConf, open_dict, read_write
+
+log = logging.getLogger(__name__)
+
+CALM_KEYS = ("world", "robot", "perception", "supervisor", "sim", "seed")
+"""Top-level keys every calm_jax job config has (calm_jax.config.Config)."""
+
+
+@dataclass
+class BatchedLauncherConf:
+    _target_: str = "hydra_plugins.calm_batched_launcher.batched_launcher.BatchedLauncher"
+    # file written at hydra.sweep.dir (one row per job); null: no summary
+    summary_file: str | None = "summary.csv"
+    # print calm_jax progress (tables, compile + run times) to stderr
+    progress: bool = True
+
+
+ConfigStore.instance().store(
+    group="hydra/launcher", name="batched", node=BatchedLauncherConf, provider="calm_jax"
+)
+
+
+def is_calm_config(cfg: Any) -> bool:
+    """Whether a composed task config (without ``hydra``) is a calm_jax job config."""
+    if not isinstance(cfg, DictConfig):
+        return False
+    if not all(k in cfg for k in CALM_KEYS):
+        return False
+    try:
+        world = cfg.get("world")
+    except Exception:  # e.g. an interpolation that only resolves inside the job
+        return False
+    return isinstance(world, DictConfig) and "name" in world
+
+
+@dataclass
+class _Job:
+    idx: int
+    overrides: str  # the job's overrides, hydra.* filtered out
+    sweep_config: DictConfig
+    task_config: DictConfig | None = None  # resolved task config (calm_jax jobs only)
+    key: str | None = None  # calm_jax.sweep.job_key of task_config
+    result: Any = None  # calm_jax.sweep.JobResult
+
+
+class BatchedLauncher(Launcher):
+    def __init__(self, summary_file: str | None = "summary.csv", progress: bool = True) -> None:
+        super().__init__()
+        self.summary_file = summary_file
+        self.progress = progress
+        self.config: DictConfig | None = None
+        self.task_function: TaskFunction | None = None
+        self.hydra_context: HydraContext | None = None
+        self._rows: dict[int, dict] = {}  # summary rows of every batch launched so far
+
+    def setup(
+        self,
+        *,
+        hydra_context: HydraContext,
+        task_function: TaskFunction,
+        config: DictConfig,
+    ) -> None:
+        self.config = config
+        self.hydra_context = hydra_context
+        self.task_function = task_function
+
+    # -- composition ----------------------------------------------------------------------
+
+    def _compose(self, job_overrides: Sequence[Sequence[str]], initial_job_idx: int
+                 ) -> list[_Job]:
+        assert self.hydra_context is not None and self.config is not None
+        jobs = []
+        for i, overrides in enumerate(job_overrides):
+            idx = initial_job_idx + i
+            lst = " ".join(filter_overrides(overrides))
+            log.info(f"\t#{idx} : {lst}")
+            sweep_config = self.hydra_context.config_loader.load_sweep_config(
+                self.config, list(overrides)
+            )
+            with open_dict(sweep_config):
+                sweep_config.hydra.job.id = idx
+                sweep_config.hydra.job.num = idx
+            jobs.append(_Job(idx, lst, sweep_config))
+        return jobs
+
+    @staticmethod
+    def _resolved_task_config(sweep_config: DictConfig) -> DictConfig | None:
+        """The job's task config (what run_job hands the task function: the config without
+        ``hydra``), with interpolations resolved under the job's own HydraConfig (runtime
+        output_dir set as run_job sets it), so it maps to the same calm_jax job key. None if
+        it is not a calm_jax config or cannot be resolved here."""
+        task = copy.deepcopy(sweep_config)
+        with read_write(task), open_dict(task):
+            del task["hydra"]
+        if not is_calm_config(task):
+            return None
+        hc = HydraConfig.instance()
+        orig = hc.cfg
+        try:
+            cfg = copy.deepcopy(sweep_config)
+            out = str(OmegaConf.select(cfg, "hydra.sweep.dir"))
+            out = os.path.join(out, str(OmegaConf.select(cfg, "hydra.sweep.subdir")))
+            with read_write(cfg.hydra.runtime), open_dict(cfg.hydra.runtime):
+                cfg.hydra.runtime.output_dir = os.path.abspath(out)
+            hc.set_config(cfg)
+            return OmegaConf.create(OmegaConf.to_container(task, resolve=True))
+        except Exception as e:  # unresolvable here: the task function runs it on its own
+            log.warning(f"job {sweep_config.hydra.job.num}: not batched ({e})")
+            return None
+        finally:
+            hc.cfg = orig
+
+    # -- launch ---------------------------------------------------------------------------
+
+    def launch(
+        self, job_overrides: Sequence[Sequence[str]], initial_job_idx: int
+    ) -> Sequence[JobReturn]:
+        setup_globals()
+        assert self.hydra_context is not None
+        assert self.config is not None
+        assert self.task_function is not None
+
+        t_start = time.perf_counter()
+        configure_log(self.config.hydra.hydra_logging, self.config.hydra.verbose)
+        sweep_dir = Path(str(self.config.hydra.sweep.dir))
+        sweep_dir.mkdir(parents=True, exist_ok=True)
+        log.info(f"Launching {len(job_overrides)} jobs locally, batched")
+        jobs = self._compose(job_overrides, initial_job_idx)
+        for job in jobs:
+            job.task_config = self._resolved_task_config(job.sweep_config)
+        calm = [j for j in jobs if j.task_config is not None]
+
+        sweep = None
+        compiles_before = 0
+        if calm:
+            from calm_jax import sweep  # heavy (jax): only when there is calm_jax work
+
+            compiles_before = sweep.compile_count()
+            self._precompute(sweep, calm)
+
+        runs: list[JobReturn] = []
+        for job in jobs:
+            if sweep is not None and job.key is not None and job.result is not None:
+                # take_precomputed pops: put the result (back) in place for this job, so
+                # sweeps with identical jobs (e.g. every one-at-a-time axis at its default
+                # value) do not recompute them one by one
+                sweep._PRECOMPUTED[job.key] = job.result
+            ret = run_job(
+                hydra_context=self.hydra_context,
+                task_function=self.task_function,
+                config=job.sweep_config,
+                job_dir_key="hydra.sweep.dir",
+                job_subdir_key="hydra.sweep.subdir",
+            )
+            if sweep is not None and job.key is not None:
+                left = sweep._PRECOMPUTED.pop(job.key, None)
+                if left is not None and ret.status == JobStatus.COMPLETED:
+                    log.warning(f"job {job.idx}: its precomputed result was not used (the task "
+                                "config differs from the one batched); it ran on its own")
+            runs.append(ret)
+            configure_log(self.config.hydra.hydra_logging, self.config.hydra.verbose)
+
+        if calm:
+            compiles = sweep.compile_count() - compiles_before
+            wall = time.perf_counter() - t_start
+            summary = self._write_summary(sweep, sweep_dir, jobs, runs)
+            n_failed = sum(r.status == JobStatus.FAILED for r in runs)
+            log.info(
+                f"Batched sweep: {len(jobs)} jobs ({len(calm)} calm_jax, {n_failed} failed), "
+                f"{compiles} compilation{'s' if compiles != 1 else ''} of the batched rollout, "
+                f"wall time {wall:.1f} s"
+                + (f", summary {summary}" if summary else "")
+            )
+        return runs
+
+    def _precompute(self, sweep, calm: list[_Job]) -> None:
+        progress = sweep.default_progress if self.progress else None
+        try:
+            results = sweep.precompute([j.task_config for j in calm], progress=progress)
+        except Exception:  # a library failure: let every task function run its own job
+            log.exception("batched precompute failed; running the jobs one by one")
+            return
+        for job, res in zip(calm, results, strict=True):
+            job.result = res
+            try:
+                job.key = sweep.job_key(job.task_config)
+            except Exception:  # its task function re-raises the problem
+                job.key = None
+
+    # -- summary --------------------------------------------------------------------------
+
+    def _write_summary(self, sweep, sweep_dir: Path, jobs: list[_Job],
+                       runs: Sequence[JobReturn]) -> Path | None:
+        if not self.summary_file:
+            return None
+        from calm_jax import config as C
+        from calm_jax import results
+
+        ident_keys = list(sweep.identifying_fields(C.Config()))
+        columns = ["job", "overrides", "status", *ident_keys, "seeds",
+                   *sweep.METRIC_KEYS, "error"]
+        for job, ret in zip(jobs, runs, strict=True):
+            if job.task_config is None:
+                continue
+            row: dict[str, Any] = {"job": job.idx, "overrides": job.overrides,
+                                   "status": ret.status.name}
+            try:
+                cfg = C.to_config(job.task_config)
+                row.update(sweep.identifying_fields(cfg))
+                row["seeds"] = cfg.seeds
+            except Exception:
+                pass
+            metrics = None
+            if ret.status == JobStatus.COMPLETED and isinstance(ret.return_value, dict):
+                metrics = ret.return_value
+            elif job.result is not None and job.result.error is None:
+                metrics = job.result.metrics
+            if metrics is not None:
+                row.update({k: metrics[k] for k in ident_keys if k in metrics})
+                if "summary" in metrics:  # seeds > 1: the means over seeds
+                    row.update({k: metrics["summary"][k]["mean"] for k in sweep.METRIC_KEYS})
+                else:
+                    row.update({k: metrics.get(k) for k in sweep.METRIC_KEYS})
+            if ret.status == JobStatus.FAILED:
+                row["error"] = str(ret._return_value)
+            self._rows[job.idx] = row
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, fieldnames=columns, extrasaction="ignore",
+                                lineterminator="\n")
+        writer.writeheader()
+        for idx in sorted(self._rows):
+            writer.writerow({k: "" if v is None else v for k, v in self._rows[idx].items()})
+        return results.write_atomic(sweep_dir / self.summary_file, buf.getvalue().encode())

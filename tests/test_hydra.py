@@ -1,0 +1,302 @@
+"""Hydra integration: composition, the batched launcher, the calm sweeper, experiments.
+
+The three real sweeps (batched, basic launcher, one invalid job) run once, one after the other, as
+subprocesses of the ``calm-jax`` console script with a 1 s horizon (module fixture ``sweeps``).
+"""
+
+import copy
+import csv
+import importlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir, version
+from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.core.singleton import Singleton
+from hydra.errors import ConfigCompositionException
+from hydra.test_utils.launcher_common_tests import (
+    BatchedSweeperTestSuite,
+    IntegrationTestSuite,
+    LauncherTestSuite,
+)
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
+
+from calm_jax import config as C
+from calm_jax import sweep
+
+REPO = Path(__file__).resolve().parent.parent
+CONF = str(REPO / "conf")
+CLI = shutil.which("calm-jax") or str(Path(sys.executable).parent / "calm-jax")
+FAST = ["sim.horizon=1.0"]
+SWEEP = ["robot=r0,r1,r2", "seed=0,1"]
+METRICS_KEYS = set(sweep.METRIC_KEYS) | {"world", "robot", "seed"}
+TIMEOUT = 300
+
+
+def CalmSweeper(**kw):  # noqa: N802
+    """The calm sweeper, looked up now: Hydra's plugin scan re-executes plugin modules (and
+    hydra's basic_sweeper), so a class imported at the top of this file can go stale."""
+    mod = importlib.import_module("hydra_plugins.calm_list_sweeper.calm_sweeper")
+    return mod.CalmSweeper(**kw)
+
+
+@pytest.fixture(autouse=True)
+def _restore_hydra_singletons():
+    """Leave Hydra's global state (ConfigStore, plugins, version base) as this test found it:
+    compose() below sets version_base 1.3, Hydra's launcher suites expect the 1.1 default."""
+    state = copy.deepcopy(Singleton.get_state())
+    yield
+    Singleton.set_state(state)
+
+
+def _compose(overrides=(), hydra_cfg=False):
+    C.register_configs()
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return compose("config", overrides=list(overrides), return_hydra_config=hydra_cfg)
+
+
+# -- composition --------------------------------------------------------------------------
+
+
+def test_compose_default():
+    cfg = _compose(hydra_cfg=True)
+    assert cfg.world.name == "gap" and cfg.robot.name == "r0" and cfg.seed == 0
+    assert cfg.experiment is None
+    assert cfg.hydra.launcher._target_.endswith("BatchedLauncher")
+    assert cfg.hydra.sweeper._target_.endswith("CalmSweeper")
+    C.validate(C.to_config(_compose()))
+
+
+@pytest.mark.parametrize(
+    "name, robot, params",
+    [
+        ("e1", "r0", {"world": "gap,cluttered", "robot": "r0,r1,r2", "seed": "0,1,2"}),
+        ("e2", "r2", None),
+        ("e3", "r2", {"perception.sigma_max": "0.1,0.15,0.2"}),
+    ],
+)
+def test_compose_experiments(name, robot, params):
+    cfg = _compose([f"+experiment={name}"], hydra_cfg=True)
+    assert cfg.experiment == name and cfg.robot.name == robot and cfg.world.name == "gap"
+    assert cfg.seed == 0
+    sw = cfg.hydra.sweeper
+    assert (OmegaConf.to_container(sw.params) if sw.params is not None else None) == params
+    if name == "e2":
+        assert list(sw.one_at_a_time) == [f"supervisor.{k}" for k in
+                                          ("T", "T_hold", "h_rel", "h_up", "eta_rel", "eta_up")]
+
+
+@pytest.mark.parametrize(
+    "override, needle",
+    [("robot.gama=1", "gama"), ("seed=abc", "seed"), ("world=nowhere", "nowhere")],
+)
+def test_bad_overrides_fail_at_composition(override, needle):
+    with pytest.raises(ConfigCompositionException) as e:
+        _compose([override])
+    assert needle in str(e.value) + str(e.value.__cause__)
+
+
+# -- the calm sweeper -----------------------------------------------------------------------
+
+
+def _jobs(sweeper, args=()):
+    return sweeper.job_list(list(args))
+
+
+def test_calm_sweeper_is_basic_for_cartesian_sweeps():
+    args = ["robot=r0,r1", "seed=range(0,3)", "sim.horizon=1.0"]
+    parser = OverridesParser.create()
+    basic = BasicSweeper.split_arguments(parser.parse_overrides(args), None)[0]
+    assert _jobs(CalmSweeper(), args) == basic and len(basic) == 6
+    s = CalmSweeper(params={"world": "gap,cluttered"})
+    assert len(_jobs(s, args)) == 12
+    # batches as the basic sweeper does (default: everything in one launch)
+    ovs = parser.parse_overrides(args)
+    assert [len(b) for b in CalmSweeper().split_arguments(ovs, None)] == [6]
+    assert [len(b) for b in CalmSweeper().split_arguments(ovs, 4)] == [4, 2]
+
+
+def test_calm_sweeper_one_at_a_time():
+    s = CalmSweeper(params={"seed": "0,1"},
+                    one_at_a_time={"a.x": [1, 2.5], "b": "p,q,r", "c": [True, None]})
+    jobs = _jobs(s, ["d=7"])
+    assert len(jobs) == 2 * (2 + 3 + 2)
+    assert jobs[0] == ["seed=0", "d=7", "a.x=1"]
+    assert jobs[3] == ["seed=0", "d=7", "b=q"]
+    assert jobs[5] == ["seed=0", "d=7", "c=true"]
+    assert jobs[6] == ["seed=0", "d=7", "c=null"]
+    assert jobs[7] == ["seed=1", "d=7", "a.x=1"]
+    # a one-at-a-time key replaces that key's fixed or swept override
+    assert _jobs(CalmSweeper(one_at_a_time={"d": [1, 2]}), ["d=7"]) == [["d=1"], ["d=2"]]
+
+
+def test_e2_design_has_32_jobs_and_one_invalid():
+    cfg = _compose(["+experiment=e2"], hydra_cfg=True)
+    sweeper = instantiate(cfg.hydra.sweeper)
+    assert type(sweeper).__name__ == "CalmSweeper"
+    jobs = _jobs(sweeper)
+    assert len(jobs) == 32 and all(len(j) == 1 for j in jobs)
+    assert jobs[0] == ["supervisor.T=1"] and jobs[-1] == ["supervisor.eta_up=0.11"]
+    errors = {}
+    for job in jobs:
+        c = _compose(["+experiment=e2", *job])
+        assert c.robot.name == "r2" and c.seed == 0 and c.experiment == "e2"
+        try:
+            C.validate(C.to_config(c))
+        except C.ConfigError as e:
+            errors[job[0]] = str(e)
+    # eta_rel = 0.05 is not < the default eta_up = 0.05; every other design point validates
+    assert list(errors) == ["supervisor.eta_rel=0.05"]
+    assert "supervisor.eta_rel = 0.05" in errors["supervisor.eta_rel=0.05"]
+
+
+# -- real sweeps through the console ---------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sweeps(tmp_path_factory):
+    """Three multiruns of calm-jax, one after the other, sharing a persistent XLA cache (the
+    table builders compile once): -> {name: (sweep dir, CompletedProcess)}."""
+    root = tmp_path_factory.mktemp("sweeps")
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(root / "xla_cache"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    specs = {
+        "batched": SWEEP + FAST,
+        "basic": SWEEP + FAST + ["hydra/launcher=basic"],
+        "invalid": ["perception.sigma_min=0.02,0.5,0.02", "seeds=2"] + FAST,
+    }
+    out = {}
+    for name, args in specs.items():
+        d = root / name
+        out[name] = (d, subprocess.run(
+            [CLI, "-m", *args, f"hydra.sweep.dir={d}"], cwd=root, env=env, text=True,
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, timeout=TIMEOUT))
+    return out
+
+
+def _metrics(d: Path, n: int) -> list[dict]:
+    return [json.loads((d / str(i) / "metrics.json").read_text()) for i in range(n)]
+
+
+def test_batched_multirun(sweeps):
+    d, p = sweeps["batched"]
+    assert p.returncode == 0, p.stdout
+    for i in range(6):
+        assert (d / str(i) / ".hydra" / "config.yaml").is_file()
+        assert (d / str(i) / ".hydra" / "overrides.yaml").is_file()
+    ms = _metrics(d, 6)
+    for m in ms:
+        assert METRICS_KEYS <= set(m), METRICS_KEYS - set(m)
+    assert [(m["robot"], m["seed"]) for m in ms] == [
+        (r, s) for r in ("r0", "r1", "r2") for s in (0, 1)]
+    with open(d / "summary.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 6
+    assert [r["job"] for r in rows] == [str(i) for i in range(6)]
+    assert rows[5]["overrides"] == "robot=r2 seed=1 sim.horizon=1.0"
+    assert all(r["status"] == "COMPLETED" for r in rows)
+    assert {"world", "robot", "seed", *sweep.METRIC_KEYS} <= set(rows[0])
+    assert float(rows[3]["min_true_h"]) == ms[3]["min_true_h"]
+    assert "6 jobs (6 calm_jax, 0 failed), 1 compilation of the batched rollout" in p.stdout
+    assert "was not used" not in p.stdout
+
+
+def test_basic_launcher_gives_identical_metrics(sweeps):
+    d, p = sweeps["basic"]
+    assert p.returncode == 0, p.stdout
+    assert not (d / "summary.csv").exists()
+    assert _metrics(d, 6) == _metrics(sweeps["batched"][0], 6)  # bit-identical floats
+
+
+def test_invalid_job_fails_alone(sweeps):
+    """sigma_min = 0.5 > sigma_max = 0.1 fails that job only; jobs 0 and 2 are the same job
+    (both still precomputed, one compilation); seeds=2 puts seed means in summary.csv."""
+    d, p = sweeps["invalid"]
+    assert p.returncode != 0
+    assert "perception.sigma_min = 0.5" in p.stdout
+    assert not (d / "1" / "metrics.json").exists()
+    m0, m2 = (json.loads((d / str(i) / "metrics.json").read_text()) for i in (0, 2))
+    assert m0 == m2 and m0["n_seeds"] == 2 and [r["seed"] for r in m0["seeds"]] == [0, 1]
+    with open(d / "summary.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["status"] for r in rows] == ["COMPLETED", "FAILED", "COMPLETED"]
+    assert "perception.sigma_min = 0.5" in rows[1]["error"]
+    assert rows[0]["seeds"] == "2"
+    assert float(rows[0]["min_true_h"]) == m0["summary"]["min_true_h"]["mean"]
+    assert "3 jobs (3 calm_jax, 1 failed), 1 compilation of" in p.stdout
+    assert "was not used" not in p.stdout
+
+
+# -- Hydra's launcher contract suites (tasks that are not calm_jax apps) ---------------------
+
+
+COMPAT_WARNINGS = [
+    pytest.mark.filterwarnings("ignore::hydra.errors.Hydra14MigrationWarning"),
+    pytest.mark.filterwarnings("ignore:Future Hydra versions will no longer change working"),
+]
+
+
+@pytest.mark.parametrize("launcher_name, overrides", [("batched", [])])
+class TestBatchedLauncher(LauncherTestSuite):
+    pytestmark = COMPAT_WARNINGS
+
+    @pytest.fixture(autouse=True)
+    def _compat_version_base(self):
+        version.setbase("1.1")  # what these suites assume (hydra.job.chdir defaults to True)
+
+
+@pytest.mark.parametrize(
+    "launcher_name, overrides",
+    [("batched", ["hydra/sweeper=calm", "hydra.sweeper.max_batch_size=2"])],
+)
+class TestCalmSweeperBatches(BatchedSweeperTestSuite):
+    pytestmark = COMPAT_WARNINGS
+
+    @pytest.fixture(autouse=True)
+    def _compat_version_base(self):
+        version.setbase("1.1")
+
+
+@pytest.mark.parametrize(
+    "task_launcher_cfg, extra_flags", [({}, ["-m", "hydra/launcher=batched"])]
+)
+class TestBatchedLauncherIntegration(IntegrationTestSuite):
+    pass
+
+
+# -- discovery ---------------------------------------------------------------------------------
+
+
+def test_plugins_discovered_after_install(tmp_path):
+    """From outside the repo, Hydra finds both plugins, and scanning imports neither jax nor
+    calm_jax (the plugin modules stay light)."""
+    code = (
+        "import sys\n"
+        "from hydra.core.plugins import Plugins\n"
+        "from hydra.plugins.launcher import Launcher\n"
+        "from hydra.plugins.sweeper import Sweeper\n"
+        "p = Plugins.instance()\n"
+        "print([c.__name__ for c in p.discover(Launcher) + p.discover(Sweeper)])\n"
+        "print('heavy:', [m for m in ('jax', 'calm_jax') if m in sys.modules])\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, text=True,
+                       capture_output=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "BatchedLauncher" in r.stdout and "CalmSweeper" in r.stdout
+    assert "heavy: []" in r.stdout
+
+
+def test_plugins_discovered_in_process():
+    from hydra.core.plugins import Plugins
+    from hydra.plugins.launcher import Launcher
+
+    names = [c.__name__ for c in Plugins.instance().discover(Launcher)]
+    assert "BatchedLauncher" in names
