@@ -47,6 +47,8 @@ REFINE_ROUNDS = 5
 """Refinement rounds; each shrinks the window by ``2 / (N_REFINE - 1)``."""
 NEWTON_STEPS = 2
 """Safeguarded Newton steps on ``f(theta)`` after the refinement."""
+NEWTON_PROBE = 1e-3
+"""Secant spacing for ``f''``, as a fraction of the last refinement spacing."""
 NORM_BOUNDS = ("exact", "conservative")
 
 _SQRT2 = math.sqrt(2.0)
@@ -221,18 +223,20 @@ def _projection_directions(rows, u_nom):
     return _safe_atan2(p[:, 1], p[:, 0])
 
 
-def _newton_direction(theta, cost_on_ray, max_step):
-    """One safeguarded Newton step on ``f(theta)``, limited to ``|step| <= max_step``."""
-    one = jnp.ones_like(theta)
+def _newton_direction(theta, cost, max_step):
+    """Safeguarded Newton step on ``f = cost`` from ``theta``, limited to ``+-max_step``.
 
-    def slope(t):
-        return jax.jvp(cost_on_ray, (t,), (one,))[1]
-
-    f1, f2 = jax.jvp(slope, (theta,), (one,))
-    ok = (f2 > 0) & jnp.isfinite(f1) & jnp.isfinite(f2)
-    newton = -f1 / jnp.where(ok, f2, 1.0)
-    step = jnp.where(ok, newton, -jnp.sign(jnp.where(jnp.isfinite(f1), f1, 0.0)) * max_step)
-    return theta + jnp.clip(step, -max_step, max_step)
+    ``f'`` is exact (forward mode) at ``theta`` and ``theta + h``, ``f''`` their secant, with
+    ``h = NEWTON_PROBE * max_step``; ``cost`` maps ``(2,)`` angles to ``(2,)`` costs.
+    """
+    h = NEWTON_PROBE * max_step
+    probes = theta + jnp.asarray([0.0, h], theta.dtype)
+    _, (slope, slope_h) = jax.jvp(cost, (probes,), (jnp.ones_like(probes),))
+    curvature = (slope_h - slope) / h
+    ok = (curvature > 0) & jnp.isfinite(curvature) & jnp.isfinite(slope)
+    newton = -slope / jnp.where(ok, curvature, 1.0)
+    down = jnp.where(jnp.isfinite(slope), -jnp.sign(slope), 0.0) * max_step
+    return theta + jnp.clip(jnp.where(ok, newton, down), -max_step, max_step)
 
 
 def _check_static(top_k, norm_bound, n_ring, n_refine, refine_rounds, newton_steps):
@@ -352,28 +356,35 @@ def safety_filter(
     cand = _concat(cand, zero)
     best = _take(cand, _best_index(cand, rtol))
 
-    # 5: bracketing refinement (the optimum lies within one sample spacing of the best sample).
-    half_width = 2.0 * math.pi / n_ring
+    # 5: bracketing refinement (the optimum lies within one sample spacing of the best sample),
+    # then safeguarded Newton steps. Loops are scans so the body compiles once.
+    shrink = 2.0 / (n_refine - 1)
+    half_widths = jnp.asarray(2.0 * math.pi / n_ring * shrink ** np.arange(refine_rounds), dtype)
     offsets = jnp.linspace(-1.0, 1.0, n_refine, dtype=dtype)
-    for _ in range(refine_rounds):
-        best = _merge(best, on_rays_uncapped(best.theta[0] + half_width * offsets), rtol)
-        half_width *= 2.0 / (n_refine - 1)
 
-    def cost_on_ray(theta):
-        return _on_ray(theta, reach, rows, u_nom, reach, rtol).cost
+    def refine(best, half_width):
+        return _merge(best, on_rays_uncapped(best.theta[0] + half_width * offsets), rtol), None
 
-    for _ in range(newton_steps):
-        theta = _newton_direction(best.theta[0], cost_on_ray, half_width)
-        best = _merge(best, on_rays_uncapped(theta[None]), rtol)
+    best, _ = jax.lax.scan(refine, best, half_widths)
+    newton_window = 2.0 * math.pi / n_ring * shrink**refine_rounds
+
+    def probe(thetas):
+        return on_rays_uncapped(thetas).cost
+
+    def newton(best, _):
+        theta = _newton_direction(best.theta[0], probe, newton_window)
+        return _merge(best, on_rays_uncapped(theta[None]), rtol), None
+
+    best, _ = jax.lax.scan(newton, best, None, length=newton_steps)
 
     rho, theta = best.rho[0], best.theta[0]
     u_polar = jnp.clip(rho * jnp.stack([jnp.cos(theta), jnp.sin(theta)]), -v, v)
 
-    # A feasible u_nom is its own optimum: return it bit-exactly.
-    nominal_ok = jnp.all(jnp.abs(u_nom) <= v) & jnp.all(
-        constraint_slack(u_nom, G_live, c_live, b_live) >= 0
-    )
-    u = jnp.where(nominal_ok, u_nom, u_polar)
+    # The box projection of u_nom minimises over the box; if it is feasible it is the optimum
+    # (u_nom itself when feasible): return it bit-exactly.
+    u_box = jnp.clip(u_nom, -v, v)
+    box_ok = jnp.all(constraint_slack(u_box, G_live, c_live, b_live) >= 0)
+    u = jnp.where(box_ok, u_box, u_polar)
 
     # Truthful flags: every unmasked row (pruned or not) against the returned u.
     slack = constraint_slack(u, G_live, c_live, b_live)

@@ -27,12 +27,12 @@ MARGIN = 1e-3  # feasibility is compared only where it is robust to this relativ
 # Random instances.
 
 
-def _instance(rng, cone):
-    """One random instance, padded to K_MAX rows with masked garbage.
+def _instance(rng, cone, k_max=K_MAX):
+    """One random instance, padded to k_max rows with masked garbage.
 
-    Returns dict(u_nom (2,), G (K_MAX, 2), c, b, mask (K_MAX,), v ()); the live rows come first.
+    Returns dict(u_nom (2,), G (k_max, 2), c, b, mask (k_max,), v ()); the live rows come first.
     """
-    K = int(rng.integers(1, K_MAX + 1))
+    K = int(rng.integers(1, k_max + 1))
     v = 10 ** rng.uniform(-1.0, 0.5) if rng.random() > 0.05 else 10 ** rng.uniform(-4, -2)
     u_nom = rng.normal(size=2) * v * rng.uniform(0.2, 2.5)
     angles = rng.uniform(0.0, 2 * math.pi, K)
@@ -64,13 +64,13 @@ def _instance(rng, cone):
         c[k] = rng.choice([-0.5, 0.0, 0.1])
     if rng.random() < 0.05:  # exactly one active row
         c[0] = G[0] @ u_nom - b[0] * np.linalg.norm(u_nom)
-    pad = K_MAX - K
+    pad = k_max - K
     return dict(
         u_nom=u_nom,
         G=np.concatenate([G, 1e6 * rng.normal(size=(pad, 2))]),
         c=np.concatenate([c, 1e6 * rng.normal(size=pad)]),
         b=np.concatenate([b, 1e6 * np.abs(rng.normal(size=pad))]),
-        mask=np.arange(K_MAX) < K,
+        mask=np.arange(k_max) < K,
         v=v,
     )
 
@@ -193,3 +193,354 @@ def test_half_planes_match_quadprog():
     assert worst_du <= 1e-6
     assert worst_slack >= -1e-9
     assert not disagree
+
+
+def test_cones_match_clarabel():
+    rng = np.random.default_rng(1)
+    instances = [_instance(rng, cone=True) for _ in range(N_INSTANCES)]
+    out = _run_batch(_batch(instances))
+    worst_gap, worst_slack, n_compared, n_robust, disagree = -np.inf, np.inf, 0, 0, []
+    for n, inst in enumerate(instances):
+        G, c, b = _live(inst)
+        u, v, u_nom = out.u[n], inst["v"], inst["u_nom"]
+        assert np.all(np.abs(u) <= v)
+        if out.feasible[n]:
+            worst_slack = min(worst_slack, _slack(u, G, c, b).min())
+        u_ref, _ = _socp(u_nom, G, c, b, v)
+        if u_ref is not None and out.feasible[n]:
+            n_compared += 1
+            gap = np.sum((u - u_nom) ** 2) - np.sum((u_ref - u_nom) ** 2)
+            worst_gap = max(worst_gap, gap)
+        delta = _margins(inst)
+        surely_feasible = _socp(u_nom, G, c + delta, b, v * (1 - MARGIN))[0] is not None
+        surely_infeasible = (
+            _socp(u_nom, G, c - delta, b, v * (1 + MARGIN))[1]
+            == clarabel.SolverStatus.PrimalInfeasible
+        )
+        n_robust += surely_feasible or surely_infeasible
+        if (surely_feasible and not out.feasible[n]) or (surely_infeasible and out.feasible[n]):
+            disagree.append(n)
+    print(
+        f"\nb>0: {n_compared} compared, max cost gap = {worst_gap:.2e}, min slack = "
+        f"{worst_slack:.2e}, {n_robust} robust flags, {len(disagree)} disagreements"
+    )
+    assert n_compared > N_INSTANCES // 3
+    assert worst_gap <= 1e-5
+    assert worst_slack >= -1e-9
+    assert not disagree
+
+
+# ---------------------------------------------------------------------------------------------
+# Properties on small instances (one compile per configuration, shared across examples).
+
+K_SMALL = 6
+_filter_small = jax.jit(_filter_one)
+_filter_small_conservative = jax.jit(
+    lambda u_nom, G, c, b, mask, v: safety_filter(
+        u_nom, G, c, v, b, mask=mask, norm_bound="conservative"
+    )
+)
+
+
+def _magnitude(signed=True):
+    """Floats with magnitudes 1e-8 .. 1e8 (and zero)."""
+    exponent = st.floats(-8.0, 8.0)
+    sign = st.sampled_from([-1.0, 1.0] if signed else [1.0])
+    return st.one_of(st.just(0.0), st.builds(lambda s, e: s * 10.0**e, sign, exponent))
+
+
+def _vector(n, signed=True):
+    return st.lists(_magnitude(signed), min_size=n, max_size=n).map(np.array)
+
+
+@st.composite
+def _extreme_instance(draw):
+    return dict(
+        u_nom=draw(_vector(2)),
+        G=draw(_vector(2 * K_SMALL)).reshape(K_SMALL, 2),
+        c=draw(_vector(K_SMALL)),
+        b=draw(_vector(K_SMALL, signed=False)),
+        mask=np.array(draw(st.lists(st.booleans(), min_size=K_SMALL, max_size=K_SMALL))),
+        v=draw(_magnitude(signed=False).filter(lambda x: x > 0)),
+    )
+
+
+def _args(inst, dtype=np.float64):
+    return tuple(
+        inst[k] if k == "mask" else np.asarray(inst[k], dtype)
+        for k in ("u_nom", "G", "c", "b", "mask", "v")
+    )
+
+
+def _check_contract(out, inst, rtol):
+    """Finite outputs, box satisfied, ``feasible`` truthful, ``violation`` consistent."""
+    u = np.asarray(out.u, np.float64)
+    assert np.all(np.isfinite(u)) and np.isfinite(out.violation)
+    assert np.all(np.abs(u) <= np.float64(np.asarray(inst["v"], u.dtype)))
+    G, c, b = (np.asarray(x, np.float64) for x in _live(inst))
+    slack = _slack(u, G, c, b)
+    scale = 1 + np.abs(c) + (np.linalg.norm(G, axis=1) + b) * np.linalg.norm(u)
+    if out.feasible:
+        assert np.all(slack >= -2 * rtol * scale)
+        assert out.violation == 0
+    else:
+        assert out.violation > 0
+        assert np.isclose(out.violation, np.max(-slack), rtol=1e-3 if rtol > 1e-8 else 1e-9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(_extreme_instance())
+def test_finite_and_truthful_for_extreme_inputs(inst):
+    _check_contract(_filter_small(*_args(inst)), inst, rtol=1e-10)
+
+
+_filter_small_f32 = jax.jit(_filter_one)
+
+
+@settings(max_examples=100, deadline=None)
+@given(_extreme_instance())
+def test_finite_and_truthful_in_float32(inst):
+    inst32 = {k: (x if k == "mask" else np.asarray(x, np.float32)) for k, x in inst.items()}
+    out = _filter_small_f32(*_args(inst32, np.float32))
+    assert out.u.dtype == jnp.float32 and out.violation.dtype == jnp.float32
+    _check_contract(out, inst32, rtol=1e-6)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    u_nom=_vector(2),
+    v=_magnitude(signed=False).filter(lambda x: x > 0),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_unconstrained_returns_clipped_nominal(u_nom, v, seed):
+    rng = np.random.default_rng(seed)
+    garbage = dict(
+        G=1e6 * rng.normal(size=(K_SMALL, 2)),
+        c=1e6 * rng.normal(size=K_SMALL),
+        b=1e6 * np.abs(rng.normal(size=K_SMALL)),
+    )
+    inst = dict(u_nom=u_nom, mask=np.zeros(K_SMALL, bool), v=v, **garbage)
+    out = _filter_small(*_args(inst))
+    expected = np.clip(u_nom, -v, v)
+    np.testing.assert_allclose(out.u, expected, rtol=1e-12, atol=1e-12 * v)
+    assert out.feasible and out.violation == 0
+    step = np.linalg.norm(expected - u_nom)
+    assert bool(out.active) == (step > 1e-9 * (1 + np.linalg.norm(u_nom)))
+
+
+def test_masked_rows_are_inert():
+    rng = np.random.default_rng(2)
+    drop_row = jax.jit(lambda u, G, c, b, m, v: safety_filter(u, G[:-1], c[:-1], v, b[:-1]))
+    for n in range(100):
+        inst = _instance(rng, cone=n % 2 == 1, k_max=K_SMALL)
+        inst["mask"] = np.ones(K_SMALL, bool)
+        inst["mask"][-1] = False
+        out = _filter_small(*_args(inst))
+        other = {k: np.copy(x) for k, x in inst.items()}
+        other["G"][-1], other["c"][-1], other["b"][-1] = (-3e7, 2e7), 1e9, 5.0
+        out_other = _filter_small(*_args(other))
+        np.testing.assert_array_equal(out.u, out_other.u)  # bit-identical
+        assert out.feasible == out_other.feasible
+        out_dropped = drop_row(*_args(inst))
+        assert out.feasible == out_dropped.feasible
+        if out.feasible:
+            cost = np.sum((out.u - inst["u_nom"]) ** 2)
+            cost_dropped = np.sum((out_dropped.u - inst["u_nom"]) ** 2)
+            assert abs(cost - cost_dropped) <= 1e-9
+
+
+def _obstacle_instances(rng, n, K, n_near_max=4):
+    """Robot at the origin among K circular obstacles: up to n_near_max near, the rest far
+    enough to be provably inert (their slack lower bound over the box is positive).
+
+    Rows are constraint (6): grad h . u - b ||u|| >= -gamma h + a, with unit gradients.
+    """
+    v = rng.uniform(0.3, 1.5, n)
+    gamma = rng.uniform(1.0, 3.0, (n, 1))
+    a = rng.uniform(0.0, 0.3, (n, K))
+    b = rng.uniform(0.0, 0.6, (n, K))
+    inert_h = (math.sqrt(2) * v[:, None] * (1.0 + b) + a) / gamma  # lb_k >= 0 beyond this h
+    near = np.argsort(rng.random((n, K)), 1) < rng.integers(0, n_near_max + 1, (n, 1))
+    h = np.where(
+        near, rng.uniform(-0.05, 0.4, (n, K)), inert_h + rng.uniform(0.01, 5.0, (n, K))
+    )
+    towards = rng.uniform(0, 2 * math.pi, (n, K))
+    grad = -np.stack([np.cos(towards), np.sin(towards)], -1)  # points away from the obstacle
+    u_nom = rng.normal(size=(n, 2)) * v[:, None] * 1.5
+    return u_nom, grad, -gamma * h + a, b, v
+
+
+def test_top_k_pruning_matches_full_search():
+    rng = np.random.default_rng(3)
+    u_nom, G, c, b, v = _obstacle_instances(rng, 512, 12)
+    full = jax.jit(jax.vmap(lambda *a: safety_filter(*a[:4], a[4])))
+    pruned = jax.jit(jax.vmap(lambda *a: safety_filter(*a[:4], a[4], top_k=4)))
+    for bb in (np.zeros_like(b), b):
+        out_full = full(u_nom, G, c, v, bb)
+        out_pruned = pruned(u_nom, G, c, v, bb)
+        np.testing.assert_array_equal(out_full.feasible, out_pruned.feasible)
+        cost_full = np.sum((out_full.u - u_nom) ** 2, -1)
+        cost_pruned = np.sum((out_pruned.u - u_nom) ** 2, -1)
+        ok = np.asarray(out_full.feasible)
+        assert ok.mean() > 0.5
+        np.testing.assert_allclose(cost_pruned[ok], cost_full[ok], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(out_pruned.u[ok], out_full.u[ok], rtol=0, atol=1e-5)
+
+
+def test_conservative_mode_is_the_exact_qp_with_shifted_c():
+    rng = np.random.default_rng(4)
+    for _ in range(100):
+        inst = _instance(rng, cone=True, k_max=K_SMALL)
+        out = _filter_small_conservative(*_args(inst))
+        shifted = dict(inst, c=inst["c"] + inst["b"] * math.sqrt(2) * inst["v"], b=0 * inst["b"])
+        out_shifted = _filter_small(*_args(shifted))
+        np.testing.assert_allclose(out.u, out_shifted.u, rtol=0, atol=1e-12)
+        assert out.feasible == out_shifted.feasible
+        G, c, _ = _live(shifted)
+        u_qp = _qp(inst["u_nom"], G, c, inst["v"])
+        if u_qp is not None and out.feasible:
+            np.testing.assert_allclose(out.u, u_qp, rtol=0, atol=1e-6)
+        if out.feasible:  # sound: the conservative u satisfies the exact cone rows
+            assert np.all(_slack(np.asarray(out.u), *_live(inst)) >= -1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+# Known answers, gradients, compilation, argument checks.
+
+
+def _padded(u_nom, G, c, v, b=None):
+    """A K_SMALL-row instance: the given rows first, then masked garbage."""
+    G, c = np.reshape(np.asarray(G, float), (-1, 2)), np.asarray(c, float)
+    K = c.shape[0]
+    b = np.zeros(K) if b is None else np.asarray(b, float)
+    pad = K_SMALL - K
+    return dict(
+        u_nom=np.asarray(u_nom, float),
+        G=np.concatenate([G, np.full((pad, 2), 7e5)]),
+        c=np.concatenate([c, np.full(pad, 3e5)]),
+        b=np.concatenate([b, np.full(pad, 1e5)]),
+        mask=np.arange(K_SMALL) < K,
+        v=float(v),
+    )
+
+
+def _solve(*problem):
+    return _filter_small(*_args(_padded(*problem)))
+
+
+def test_known_answers():
+    # projection on one half-plane u_0 <= 1
+    out = _solve([2.0, 0.5], [[-1.0, 0.0]], [-1.0], 1.5)
+    np.testing.assert_allclose(out.u, [1.0, 0.5], atol=1e-12)
+    assert out.feasible and out.active
+    # a feasible nominal input is returned bit-exactly and the filter is not active
+    out = _solve([0.3, 0.2], [[-1.0, 0.0]], [-1.0], 1.5)
+    assert np.array_equal(out.u, [0.3, 0.2]) and not out.active
+    # corner of the box, no rows
+    out = _solve([5.0, -7.0], np.zeros((0, 2)), [], 2.0)
+    assert np.array_equal(out.u, [2.0, -2.0]) and out.active
+    # vertex of two half-planes u_0 + u_1 <= 1, u_0 - u_1 >= 0.5 from u_nom = (1, 1)
+    out = _solve([1.0, 1.0], [[-1.0, -1.0], [1.0, -1.0]], [-1.0, 0.5], 3.0)
+    np.testing.assert_allclose(out.u, [0.75, 0.25], atol=1e-12)
+    # cone with u_nom = 0 (no nominal direction): min ||u|| s.t. u_0 - ||u||/2 >= 1/2 -> (1, 0)
+    out = _solve([0.0, 0.0], [[1.0, 0.0]], [0.5], 3.0, [0.5])
+    np.testing.assert_allclose(out.u, [1.0, 0.0], atol=1e-9)
+    # disc ||u|| <= 1 (G = 0, b = 1, c = -1): radial projection
+    out = _solve([3.0, 4.0], [[0.0, 0.0]], [-1.0], 10.0, [1.0])
+    np.testing.assert_allclose(out.u, [0.6, 0.8], atol=1e-9)
+    # infeasible strip u_0 >= 1, u_0 <= -1: least violating input u_0 = 0, violation 1
+    out = _solve([0.5, 0.5], [[1.0, 0.0], [-1.0, 0.0]], [1.0, 1.0], 2.0)
+    assert not out.feasible
+    np.testing.assert_allclose([out.violation, out.u[0]], [1.0, 0.0], atol=1e-9)
+    # infeasible beyond the box: u_0 >= 2 with v_max = 1 -> u_0 = 1, violation 1
+    out = _solve([0.0, 0.5], [[1.0, 0.0]], [2.0], 1.0)
+    assert not out.feasible
+    np.testing.assert_allclose(out.u, [1.0, 0.5], atol=1e-6)
+    np.testing.assert_allclose(out.violation, 1.0, atol=1e-9)
+    # an all-zero row is satisfied; a zero row with c > 0 is not
+    assert _solve([0.0, 0.0], [[0.0, 0.0]], [0.0], 1.0).feasible
+    assert not _solve([0.0, 0.0], [[0.0, 0.0]], [1.0], 1.0).feasible
+    assert isinstance(out, FilterResult)
+
+
+_TARGET = np.array([0.3, -0.2])
+
+
+def _loss(u_nom, G, c, b, mask, v):
+    out = safety_filter(u_nom, G, c, v, b, mask=mask, top_k=4)
+    return jnp.sum((out.u - _TARGET) ** 2) + jnp.sum(out.u)
+
+
+_grads = jax.jit(jax.vmap(jax.grad(_loss, argnums=(0, 1, 2, 3))))
+
+
+def test_gradients_are_finite_and_right_for_a_projection():
+    rng = np.random.default_rng(5)
+    insts = [_instance(rng, cone=n % 2 == 1, k_max=K_SMALL) for n in range(256)]
+    insts.append(dict(insts[0], u_nom=np.zeros(2), c=np.zeros(K_SMALL)))  # u = 0 optimum
+    insts.append(dict(insts[1], G=0 * insts[1]["G"]))  # all-zero gradients
+    # one active half-plane g . u >= 1: u = u_nom + (1 - g . u_nom) g / |g|^2
+    g, u_nom = np.array([1.0, 2.0]), np.array([0.1, -0.3])
+    insts.append(_padded(u_nom, [g], [1.0], 10.0))
+    d_unom, d_G, d_c, d_b = _grads(*_args(_batch(insts)))
+    for d in (d_unom, d_G, d_c, d_b):
+        assert np.all(np.isfinite(d))
+    u = u_nom + (1.0 - g @ u_nom) * g / (g @ g)
+    dL_du = 2.0 * (u - _TARGET) + 1.0
+    np.testing.assert_allclose(d_c[-1, 0], dL_du @ g / (g @ g), atol=1e-9)
+    np.testing.assert_allclose(d_unom[-1], dL_du - (dL_du @ g) * g / (g @ g), atol=1e-9)
+    np.testing.assert_allclose(d_c[-1, 1:], 0.0, atol=0)  # masked rows get no gradient
+
+
+def test_one_trace_for_equal_shapes():
+    traces = []
+
+    def counted(u_nom, G, c, v, b):
+        traces.append(1)
+        return safety_filter(u_nom, G, c, v, b, n_ring=8, refine_rounds=1, newton_steps=0)
+
+    f = jax.jit(counted)
+    rng = np.random.default_rng(6)
+    for _ in range(3):
+        f(rng.normal(size=2), rng.normal(size=(3, 2)), rng.normal(size=3), 1.0, rng.random(3))
+    assert len(traces) == 1
+
+
+def test_rejects_bad_arguments():
+    u, G, c = jnp.zeros(2), jnp.zeros((2, 2)), jnp.zeros(2)
+    with pytest.raises(ValueError, match="norm_bound"):
+        safety_filter(u, G, c, 1.0, norm_bound="loose")
+    for top_k in (0, 2.5, True):
+        with pytest.raises(ValueError, match="top_k"):
+            safety_filter(u, G, c, 1.0, top_k=top_k)
+    with pytest.raises(ValueError, match="expects"):
+        safety_filter(u, jnp.zeros((2, 3)), c, 1.0)
+    with pytest.raises(ValueError, match="v_max"):
+        safety_filter(u, G, c, jnp.ones(2))
+
+
+def test_constraint_slack():
+    u = jnp.array([3.0, 4.0])
+    G = jnp.array([[1.0, 0.0], [0.0, 2.0]])
+    np.testing.assert_allclose(
+        constraint_slack(u, G, jnp.array([1.0, 2.0]), jnp.array([0.5, 0.0])), [-0.5, 6.0]
+    )
+    np.testing.assert_allclose(constraint_slack(u, G, jnp.zeros(2)), [3.0, 8.0])
+
+
+@pytest.mark.slow
+def test_timing_report():
+    """Time of one jitted vmapped call on 1024 instances (printed, not asserted)."""
+    import time
+
+    rng = np.random.default_rng(7)
+    for K in (2, 8, 30):
+        u_nom, G, c, b, v = _obstacle_instances(rng, 1024, K)
+        f = jax.jit(jax.vmap(lambda *a: safety_filter(*a[:4], a[4], top_k=4)))
+        jax.block_until_ready(f(u_nom, G, c, v, b))
+        times = []
+        for _ in range(10):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(u_nom, G, c, v, b))
+            times.append(time.perf_counter() - t0)
+        print(f"\nK={K}, top_k=4, 1024 instances: {1e3 * np.median(times):.1f} ms")
