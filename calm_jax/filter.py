@@ -201,9 +201,11 @@ def _merge(best, new, rtol):
 
 
 def _vertex_directions(rows):
-    """Directions where two rows are active together: ``(c_i G_j - c_j G_i) . e = c_i b_j - c_j b_i``.
+    """Directions where rows i and j are active together.
 
-    ``(P, 2)`` pairs -> ``(2 P,)`` angles (both roots; spurious ones are harmless candidates).
+    ``rho q_i = c_i`` and ``rho q_j = c_j`` give ``(c_i G_j - c_j G_i) . e = c_i b_j - c_j b_i``,
+    i.e. ``a . e = d``. ``(K, ...)`` rows -> ``(2 P,)`` angles for the ``P`` pairs (both roots;
+    spurious ones are harmless candidates).
     """
     i, j = np.triu_indices(rows.c.shape[0], 1)
     a = rows.c[i, None] * rows.G[j] - rows.c[j, None] * rows.G[i]
@@ -273,7 +275,7 @@ def safety_filter(
     refine_rounds=REFINE_ROUNDS,
     newton_steps=NEWTON_STEPS,
 ) -> FilterResult:
-    """Minimise ``||u - u_nom||^2`` s.t. ``G_k u - b_k ||u|| >= c_k`` (unmasked k), ``|u_i| <= v_max``.
+    """Minimise ``||u - u_nom||^2`` s.t. ``G_k u - b_k ||u|| >= c_k`` and ``|u_i| <= v_max``.
 
     Args:
       u_nom: ``(2,)`` nominal input.

@@ -361,9 +361,7 @@ def _obstacle_instances(rng, n, K, n_near_max=4):
     b = rng.uniform(0.0, 0.6, (n, K))
     inert_h = (math.sqrt(2) * v[:, None] * (1.0 + b) + a) / gamma  # lb_k >= 0 beyond this h
     near = np.argsort(rng.random((n, K)), 1) < rng.integers(0, n_near_max + 1, (n, 1))
-    h = np.where(
-        near, rng.uniform(-0.05, 0.4, (n, K)), inert_h + rng.uniform(0.01, 5.0, (n, K))
-    )
+    h = np.where(near, rng.uniform(-0.05, 0.4, (n, K)), inert_h + rng.uniform(0.01, 5.0, (n, K)))
     towards = rng.uniform(0, 2 * math.pi, (n, K))
     grad = -np.stack([np.cos(towards), np.sin(towards)], -1)  # points away from the obstacle
     u_nom = rng.normal(size=(n, 2)) * v[:, None] * 1.5
