@@ -8,7 +8,7 @@ i.e. rows G_k u - b_k ||u|| >= c_k of :func:`calm_jax.filter.safety_filter`.
 
 from __future__ import annotations
 
-import jax.numpy as jnp
+from calm_jax._math import safe_norm
 
 
 def margin_coefficients(L, eps, gamma):
@@ -25,7 +25,7 @@ def constraint_rows(h, lfh, lgh, a, gamma):
 
 def safety_margin(a, b, u):
     """M(x_hat) = a + b ||u|| of eq. (7) per obstacle; -> (K,)."""
-    return a + b * jnp.linalg.norm(u)
+    return a + b * safe_norm(u)
 
 
 def robust_barrier(h, a, gamma):

@@ -6,18 +6,19 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from calm_jax._math import safe_norm, safe_sqrt
 from calm_jax.world import D_ROBOT, World
 
 
 def _chords(p, c1, r1, c2, r2):
     v = c2 - c1
-    vh = v / jnp.maximum(jnp.linalg.norm(v), 1e-12)
+    vh = v / jnp.maximum(safe_norm(v), 1e-12)
 
     def interval(c, r):
         d = c - p
         t = vh @ d
         perp = d - t * vh
-        return t, jnp.sqrt(jnp.maximum(r**2 - perp @ perp, 0.0))
+        return t, safe_sqrt(r**2 - perp @ perp)
 
     return interval(c1, r1), interval(c2, r2)
 

@@ -12,6 +12,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from calm_jax._math import safe_norm
+
 S_THRES = 2.0
 """Aggregate beacon magnitude above which sigma is at its lower plateau (paper: 2)."""
 
@@ -49,7 +51,7 @@ N_ANGLES = 24
 
 def beacon_magnitude(x, beacons, beacon_mask, s_max):
     """Aggregate magnitude S(x) = sum_r clip(1 - ||x - c_r|| / s_max, 0, 1); x (2,) -> ()."""
-    d = jnp.linalg.norm(x[None] - beacons, axis=-1)
+    d = safe_norm(x[None] - beacons)
     return jnp.sum(jnp.where(beacon_mask, jnp.clip(1.0 - d / s_max, 0.0, 1.0), 0.0))
 
 
@@ -87,7 +89,7 @@ def sigma_star(x_hat, world, perc: Perception, radius=None):
     radius = perc.eps_max if radius is None else radius
     pts = x_hat[None] + radius * ring_offsets()
     ring_max = jnp.max(jax.vmap(lambda z: noise_sigma(z, world, perc))(pts))
-    d = jnp.linalg.norm(x_hat[None] - world.beacons, axis=-1)
+    d = safe_norm(x_hat[None] - world.beacons)
     n_near = jnp.sum(world.beacon_mask & (d < perc.s_max + radius))
     lip = (perc.sigma_max - perc.sigma_min) / S_THRES * n_near / perc.s_max
     return jnp.minimum(ring_max + lip * radius * ring_covering_radius(), perc.sigma_max)
@@ -105,7 +107,7 @@ def estimate(key, x, world, perc: Perception):
     """
     sig = noise_sigma(x, world, perc)
     e = sig * jax.random.normal(key, (2,), dtype=x.dtype)
-    cap = perc.noise_trunc * sig
-    n = jnp.linalg.norm(e)
-    e = e * jnp.minimum(1.0, cap / jnp.maximum(n, 1e-30))
+    truncated = jnp.isfinite(perc.noise_trunc)  # double where: no inf/NaN in the gradient
+    cap = jnp.where(truncated, perc.noise_trunc, 1.0) * sig
+    e = e * jnp.where(truncated, jnp.minimum(1.0, cap / jnp.maximum(safe_norm(e), 1e-30)), 1.0)
     return x + e, sig

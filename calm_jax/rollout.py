@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from calm_jax import supervisor as sup
+from calm_jax._math import safe_norm
 from calm_jax.barrier import barrier_terms
 from calm_jax.filter import safety_filter
 from calm_jax.lipschitz import LipschitzTables, envelope
@@ -91,6 +92,17 @@ class Carry(NamedTuple):
     min_traversed: jax.Array
     t_goal: jax.Array
     sum_margin: jax.Array
+    soft_time: jax.Array
+    soft_violation: jax.Array
+
+
+SOFT_MIN_TAU = 0.05
+"""Temperature [m] of the soft-min over barriers used by the differentiable surrogates."""
+
+
+def soft_min(h, tau=SOFT_MIN_TAU):
+    """Smooth lower bound of min(h): -tau log sum exp(-h / tau) <= min(h); (K,) -> ()."""
+    return -tau * jax.nn.logsumexp(-h / tau)
 
 
 def _int(flag):
@@ -110,7 +122,7 @@ def init_carry(world: World, p: RunParams) -> Carry:
         status=i0, s_best=z, t_best=i0, stuck=world.start, n_steps=i0,
         min_true_h=jnp.asarray(jnp.inf, dt), n_active=i0, sum_intervention=z, n_infeasible=i0,
         n_p1=i0, n_switches=i0, sum_beta=z, min_traversed=jnp.asarray(jnp.inf, dt), t_goal=z,
-        sum_margin=z)
+        sum_margin=z, soft_time=z, soft_violation=z)
 
 
 def control(key, x, level, world: World, tables: LipschitzTables, p: RunParams, st: Static):
@@ -183,7 +195,7 @@ def step(carry: Carry, key, world: World, tables: LipschitzTables, p: RunParams,
         min_true_h=jnp.where(alive, jnp.minimum(carry.min_true_h, h_true), carry.min_true_h),
         n_active=carry.n_active + n_alive * _int(out["active"]),
         sum_intervention=carry.sum_intervention
-        + jnp.where(alive & out["active"], jnp.linalg.norm(u - out["u_nom"]), 0.0),
+        + jnp.where(alive & out["active"], safe_norm(u - out["u_nom"]), 0.0),
         n_infeasible=carry.n_infeasible + n_alive * _int(~out["feasible"]),
         n_p1=carry.n_p1 + n_alive * _int(dist > out["eps"]),
         n_switches=carry.n_switches + _int(switched),
@@ -192,6 +204,8 @@ def step(carry: Carry, key, world: World, tables: LipschitzTables, p: RunParams,
                                 carry.min_traversed),
         t_goal=jnp.where(alive & reached, (t + 1) * st.dt, carry.t_goal),
         sum_margin=carry.sum_margin + jnp.where(alive, out["margin"], 0.0),
+        soft_time=carry.soft_time + st.dt * (1.0 - s_true / route_length(world.route)),
+        soft_violation=carry.soft_violation + st.dt * jax.nn.relu(-soft_min(h_all)) ** 2,
     )
     if not st.record:
         return new, None
@@ -230,6 +244,7 @@ def summarize(c: Carry, world: World, st: Static) -> dict:
         p1_violation_frac=c.n_p1 / n, mean_margin=c.sum_margin / n, status=c.status,
         deadlocked=(c.status & STATUS_DEADLOCK) > 0, steps=c.n_steps,
         final_progress=route_progress(c.x, world.route) / route_length(world.route),
+        soft_time=c.soft_time, soft_violation=c.soft_violation,
     )
 
 

@@ -77,7 +77,9 @@ def _static(cfg: C.Config, window: int) -> Static:
 
 
 def _world_key(wc: C.WorldConf) -> tuple:
-    return tuple(sorted(dataclasses.asdict(wc).items()))
+    """Hashable identity of a world config (lists become tuples)."""
+    return tuple(sorted((k, tuple(v) if isinstance(v, list) else v)
+                        for k, v in dataclasses.asdict(wc).items()))
 
 
 @functools.lru_cache(maxsize=64)
@@ -257,7 +259,7 @@ def _run_group(members, results, say, gi, n_groups):
         records.append(jax.device_get(rec) if rec is not None else None)
         dt = time.perf_counter() - t0
         say(f"group {gi + 1}/{n_groups}: runs {lo + 1}-{min(lo + chunk, n)} of {n} "
-            f"({chunk * st.n_steps / dt / 1e6:.2f} M robot-steps/s incl. compile) "
+            f"({chunk * st.n_steps / dt:,.0f} robot-steps/s incl. compile) "
             f"in {dt:.1f} s")
     per_job: dict[int, list[dict]] = {}
     per_job_rec: dict[int, list[dict]] = {}
@@ -291,16 +293,16 @@ def job_key(cfg) -> str:
     return json.dumps(dataclasses.asdict(C.to_config(cfg)), sort_keys=True, default=str)
 
 
-def precompute(cfgs: list, *, progress=None) -> list[JobResult]:
-    """Run a sweep's jobs as batched groups and keep the results for :func:`take_precomputed`
-    (the batched launcher calls this, then lets Hydra run each job's task function)."""
-    res = run_configs(cfgs, progress=progress)
-    for cfg, r in zip(cfgs, res, strict=True):
-        try:
-            _PRECOMPUTED[job_key(cfg)] = r
-        except Exception:  # an unparseable job keeps its error; its task re-raises it
-            pass
-    return res
+def offer(key: str, result: JobResult) -> None:
+    """Hand a job's precomputed result (from a batched :func:`run_configs`) to the task
+    function that will run next for the job with this :func:`job_key` (the batched launcher
+    offers each job's result just before Hydra runs that job)."""
+    _PRECOMPUTED[key] = result
+
+
+def withdraw(key: str) -> JobResult | None:
+    """Remove an offered result that no task function took; -> it, or None."""
+    return _PRECOMPUTED.pop(key, None)
 
 
 def take_precomputed(cfg) -> JobResult | None:

@@ -1,12 +1,13 @@
 """``hydra/launcher=batched``: run a whole Hydra sweep of calm_jax jobs as batched rollouts.
 
 ``launch`` composes every job's config exactly as Hydra's BasicLauncher does, hands all the
-calm_jax job configs at once to :func:`calm_jax.sweep.precompute` (validation, grouping by static
-signature, ONE jit-compiled vmapped rollout per group), then runs each job through Hydra's own
-:func:`hydra.core.utils.run_job`, so every job folder still gets ``.hydra/``, its log and
-``metrics.json``, callbacks run, and the returned ``JobReturn`` objects are the usual ones (an
+calm_jax job configs at once to :func:`calm_jax.sweep.run_configs` (validation, grouping by
+static signature, ONE jit-compiled vmapped rollout per group), then runs each job through
+Hydra's own :func:`hydra.core.utils.run_job`, so every job folder still gets ``.hydra/``, its
+log and ``metrics.json``, callbacks run, and the returned ``JobReturn`` objects are the usual ones (an
 invalid job is FAILED with its ConfigError, the others COMPLETED). The task function picks its
-precomputed result up by its resolved config (``calm_jax.sweep.take_precomputed``).
+result, offered just before it runs (``calm_jax.sweep.offer``), by its resolved config
+(``calm_jax.sweep.take_precomputed``).
 
 After the jobs it writes ``summary.csv`` at ``hydra.sweep.dir`` (one row per job, atomically)
 and logs how many compilations of the batched rollout the sweep made and its wall time.
@@ -185,10 +186,9 @@ class BatchedLauncher(Launcher):
         runs: list[JobReturn] = []
         for job in jobs:
             if sweep is not None and job.key is not None and job.result is not None:
-                # take_precomputed pops: put the result (back) in place for this job, so
-                # sweeps with identical jobs (e.g. every one-at-a-time axis at its default
-                # value) do not recompute them one by one
-                sweep._PRECOMPUTED[job.key] = job.result
+                # offered per job just before it runs, so identical jobs (e.g. every
+                # one-at-a-time axis at its default value) each find their result
+                sweep.offer(job.key, job.result)
             ret = run_job(
                 hydra_context=self.hydra_context,
                 task_function=self.task_function,
@@ -197,7 +197,7 @@ class BatchedLauncher(Launcher):
                 job_subdir_key="hydra.sweep.subdir",
             )
             if sweep is not None and job.key is not None:
-                left = sweep._PRECOMPUTED.pop(job.key, None)
+                left = sweep.withdraw(job.key)
                 if left is not None and ret.status == JobStatus.COMPLETED:
                     log.warning(f"job {job.idx}: its precomputed result was not used (the task "
                                 "config differs from the one batched); it ran on its own")
@@ -220,7 +220,7 @@ class BatchedLauncher(Launcher):
     def _precompute(self, sweep, calm: list[_Job]) -> None:
         progress = sweep.default_progress if self.progress else None
         try:
-            results = sweep.precompute([j.task_config for j in calm], progress=progress)
+            results = sweep.run_configs([j.task_config for j in calm], progress=progress)
         except Exception:  # a library failure: let every task function run its own job
             log.exception("batched precompute failed; running the jobs one by one")
             return

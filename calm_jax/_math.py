@@ -1,0 +1,15 @@
+"""Square roots and norms whose values are exact and whose gradients stay finite at zero
+(the double-where trick), so no NaN escapes a gradient through the rollout."""
+
+import jax.numpy as jnp
+
+
+def safe_sqrt(x):
+    """sqrt(max(x, 0)) with zero gradient where x <= 0."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def safe_norm(v, axis=-1):
+    """Euclidean norm along ``axis`` with a zero (not NaN) gradient at v = 0."""
+    return safe_sqrt(jnp.sum(v**2, axis=axis))
