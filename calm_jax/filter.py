@@ -47,8 +47,6 @@ REFINE_ROUNDS = 5
 """Refinement rounds; each shrinks the window by ``2 / (N_REFINE - 1)``."""
 NEWTON_STEPS = 2
 """Safeguarded Newton steps on ``f(theta)`` after the refinement."""
-NEWTON_PROBE = 1e-3
-"""Secant spacing for ``f''``, as a fraction of the last refinement spacing."""
 NORM_BOUNDS = ("exact", "conservative")
 
 _SQRT2 = math.sqrt(2.0)
@@ -141,16 +139,17 @@ def _normalise(G, c, b):
     return _Rows(Gn, c / scale, b / scale, scale, _safe_norm2(Gn[:, 0], Gn[:, 1]))
 
 
-def _on_ray(theta, cap, rows, u_nom, reach, rtol):
-    """Best ``rho`` in ``[0, cap]`` along ``e(theta)`` and its cost, feasibility and violation.
+def _ray_bounds(theta, rows, reach):
+    """Per-row interval ``[lo_k, hi_k]`` on ``rho`` along ``e(theta)``.
 
-    ``rows`` ends with the 4 box rows.
-    ``reach`` bounds every ``rho`` (>= the box radius in any direction); bounds beyond it are
-    replaced by ``reach`` before dividing, so no division overflows. Scalars in, scalars out.
+    Row k reads ``rho q_k >= c_k`` with ``q_k = G_k . e - b_k``. ``reach`` bounds every ``rho``
+    (>= the box radius in any direction); a bound beyond it is replaced by ``reach`` before
+    dividing, so no division overflows, and a row that cannot be met along the ray gets
+    ``lo_k = reach`` (if ``q_k > 0``) or ``lo_k = 0`` (then it stays violated). Returns
+    ``e (2,), q, lo_k, hi_k (K,)``.
     """
     e = jnp.stack([jnp.cos(theta), jnp.sin(theta)])
-    q = rows.G @ e - rows.b  # row k reads rho * q_k >= c_k
-    along = u_nom @ e
+    q = rows.G @ e - rows.b
     lower = rows.c > 0  # needs rho >= c/q (impossible if q <= 0)
     lower_in = lower & (q * reach >= rows.c)
     lo_k = jnp.where(
@@ -160,6 +159,16 @@ def _on_ray(theta, cap, rows, u_nom, reach, rtol):
     )
     upper_in = (rows.c <= 0) & (q < 0) & (q * reach < rows.c)  # rho <= c/q < reach
     hi_k = jnp.where(upper_in, rows.c / jnp.where(upper_in, q, -1.0), reach)
+    return e, q, lo_k, hi_k
+
+
+def _on_ray(theta, cap, rows, u_nom, reach, rtol):
+    """Best ``rho`` in ``[0, cap]`` along ``e(theta)`` and its cost, feasibility and violation.
+
+    ``rows`` ends with the 4 box rows. Scalars in, scalars out.
+    """
+    e, q, lo_k, hi_k = _ray_bounds(theta, rows, reach)
+    along = u_nom @ e
     lo = jnp.maximum(jnp.max(lo_k), 0.0)
     hi = jnp.minimum(jnp.min(hi_k), cap)
     hi_box = jnp.min(hi_k[-4:])  # the box rows come last
@@ -172,6 +181,38 @@ def _on_ray(theta, cap, rows, u_nom, reach, rtol):
     feasible = jnp.all(slack >= -tol) & jnp.isfinite(cost)
     violation = jnp.maximum(jnp.max(-slack * rows.scale), 0.0)
     return _Candidates(theta, cap, rho, cost, feasible, violation)
+
+
+def _cost_derivatives(theta, rows, u_nom, reach):
+    """``f'(theta)``, ``f''(theta)`` of the ray cost ``f = rho^2 - 2 rho (u_nom . e)``.
+
+    On the smooth piece at ``theta``: ``rho = u_nom . e`` (interior), ``rho = c_k / q_k`` (row k
+    bounds the ray), or ``rho = 0`` (both 0). Derivatives w.r.t. ``theta`` use
+    ``e' = e_perp``, ``e'' = -e``.
+    """
+    e, q, lo_k, hi_k = _ray_bounds(theta, rows, reach)
+    e_perp = jnp.stack([-e[1], e[0]])
+    along, along_1 = u_nom @ e, u_nom @ e_perp  # along'' = -along
+    lo, hi = jnp.max(lo_k), jnp.min(hi_k)
+    k = jnp.where(along < lo, jnp.argmax(lo_k), jnp.argmin(hi_k))
+    bound = (along < lo) | (along > hi)
+    zero = bound & (jnp.where(along < lo, lo, hi) <= 0)
+    q_k, c_k = q[k], rows.c[k]
+    q_1 = rows.G[k] @ e_perp
+    q_2 = -(q_k + rows.b[k])
+    q_safe = jnp.where(q_k != 0, q_k, 1.0)
+    rho = c_k / q_safe
+    rho_1 = -rho * q_1 / q_safe
+    rho_2 = -(2.0 * rho_1 * q_1 + rho * q_2) / q_safe
+    slope_bound = 2.0 * (rho * rho_1 - rho_1 * along - rho * along_1)
+    curv_bound = 2.0 * (
+        rho_1 * rho_1 + rho * rho_2 - rho_2 * along - 2.0 * rho_1 * along_1 + rho * along
+    )
+    slope_free = -2.0 * along * along_1
+    curv_free = -2.0 * (along_1 * along_1 - along * along)
+    slope = jnp.where(zero, 0.0, jnp.where(bound, slope_bound, slope_free))
+    curvature = jnp.where(zero, 0.0, jnp.where(bound, curv_bound, curv_free))
+    return slope, curvature
 
 
 def _best_index(cand, rtol):
@@ -225,16 +266,8 @@ def _projection_directions(rows, u_nom):
     return _safe_atan2(p[:, 1], p[:, 0])
 
 
-def _newton_direction(theta, cost, max_step):
-    """Safeguarded Newton step on ``f = cost`` from ``theta``, limited to ``+-max_step``.
-
-    ``f'`` is exact (forward mode) at ``theta`` and ``theta + h``, ``f''`` their secant, with
-    ``h = NEWTON_PROBE * max_step``; ``cost`` maps ``(2,)`` angles to ``(2,)`` costs.
-    """
-    h = NEWTON_PROBE * max_step
-    probes = theta + jnp.asarray([0.0, h], theta.dtype)
-    _, (slope, slope_h) = jax.jvp(cost, (probes,), (jnp.ones_like(probes),))
-    curvature = (slope_h - slope) / h
+def _newton_direction(theta, slope, curvature, max_step):
+    """Safeguarded Newton step from ``theta``, limited to ``+-max_step``."""
     ok = (curvature > 0) & jnp.isfinite(curvature) & jnp.isfinite(slope)
     newton = -slope / jnp.where(ok, curvature, 1.0)
     down = jnp.where(jnp.isfinite(slope), -jnp.sign(slope), 0.0) * max_step
@@ -370,11 +403,10 @@ def safety_filter(
     best, _ = jax.lax.scan(refine, best, half_widths)
     newton_window = 2.0 * math.pi / n_ring * shrink**refine_rounds
 
-    def probe(thetas):
-        return on_rays_uncapped(thetas).cost
-
     def newton(best, _):
-        theta = _newton_direction(best.theta[0], probe, newton_window)
+        theta = best.theta[0]
+        slope, curvature = _cost_derivatives(theta, rows, u_nom, reach)
+        theta = _newton_direction(theta, slope, curvature, newton_window)
         return _merge(best, on_rays_uncapped(theta[None]), rtol), None
 
     best, _ = jax.lax.scan(newton, best, None, length=newton_steps)

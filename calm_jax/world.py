@@ -255,3 +255,159 @@ def pad_world(world: World, n_obstacles: int, n_beacons: int, n_route: int) -> W
 def stack_worlds(worlds: Sequence[World]) -> World:
     """Stack equally padded worlds along a new leading batch axis."""
     return jax.tree.map(lambda *xs: jnp.stack(xs), *worlds)
+
+
+# ---------------------------------------------------------------------------------------------
+# Random cluttered worlds (seeded) and the narrowest opening along a route.
+
+RANDOM_LO, RANDOM_HI = (-2.0, -8.0), (24.0, 8.0)
+"""Workspace of the random cluttered worlds (as the fixed Cluttered world: 26 m x 16 m)."""
+RANDOM_START, RANDOM_GOAL = (0.0, -4.0), (22.0, 4.0)
+"""Start and goal of the random cluttered worlds (as the fixed Cluttered world)."""
+RANDOM_N_OBSTACLES = 36
+"""Default number of circles of a random cluttered world (its padded obstacle count)."""
+RANDOM_N_PINCHES = 4
+"""Default number of opening pairs placed across the corridor (2 beacons at most each)."""
+
+
+def route_openings(world: World, route=None):
+    """Openings a route passes: every pair of circles (i, j) whose centre segment the route
+    crosses, with the gap ||c_i - c_j|| - r_i - r_j (eq. 22 on the centre line) between their
+    surfaces. route (P, 2) defaults to the world's. -> (pairs (M, 2) int, gaps (M,)) numpy,
+    host-side. A collision-free route can only cross a centre segment where the two barrier
+    discs leave an opening, so these are exactly the openings the robot must squeeze through."""
+    w = jax.device_get(world)
+    m = np.asarray(w.obstacle_mask)
+    c, r = np.asarray(w.centers)[m], np.asarray(w.radii)[m]
+    route = np.asarray(w.route if route is None else route, float)
+    seg = np.linalg.norm(np.diff(route, axis=0), axis=-1) > 1e-12
+    a, b = route[:-1][seg], route[1:][seg]
+    i, j = np.triu_indices(len(c), 1)
+    if len(i) == 0 or len(a) == 0:
+        return np.zeros((0, 2), int), np.zeros((0,))
+    p, q = c[i], c[j]
+
+    def orient(u, v, x):  # sign of the cross product (v - u) x (x - u), broadcast (S, M)
+        return np.sign((v[..., 0] - u[..., 0]) * (x[..., 1] - u[..., 1])
+                       - (v[..., 1] - u[..., 1]) * (x[..., 0] - u[..., 0]))
+
+    A, B, P, Q = a[:, None], b[:, None], p[None], q[None]
+    crosses = ((orient(A, B, P) * orient(A, B, Q) < 0)
+               & (orient(P, Q, A) * orient(P, Q, B) <= 0))
+    hit = np.any(crosses, axis=0)
+    pairs = np.stack([i[hit], j[hit]], -1)
+    gaps = np.linalg.norm(p[hit] - q[hit], axis=-1) - r[i[hit]] - r[j[hit]]
+    return pairs, gaps
+
+
+def narrowest_opening(world: World, route=None) -> float:
+    """Narrowest opening [m] the route passes (min gap of :func:`route_openings`; inf if it
+    passes between no two circles). Host-side."""
+    _, gaps = route_openings(world, route)
+    return float(np.min(gaps)) if len(gaps) else float("inf")
+
+
+def _polyline_dist(p, poly):
+    """Distance of points p (..., 2) to a polyline (S+1, 2); -> (...,)."""
+    a, b = poly[:-1], poly[1:]
+    d = b - a
+    w = p[..., None, :] - a
+    t = np.clip(np.sum(w * d, -1) / np.sum(d * d, -1), 0, 1)
+    return np.min(np.linalg.norm(w - t[..., None] * d, axis=-1), axis=-1)
+
+
+def _gaps_ok(c, r, cs, rs, min_opening):
+    """A new circle (c, r) against placed ones (cs, rs): every surface gap is either closed for
+    the robot (< d_robot: the barrier discs overlap) or at least min_opening wide."""
+    if len(cs) == 0:
+        return True
+    g = np.linalg.norm(np.asarray(cs) - c, axis=-1) - np.asarray(rs) - r
+    return bool(np.all((g < D_ROBOT) | (g >= min_opening)))
+
+
+def random_cluttered_world(seed: int = 0, *, min_opening: float = 1.75,
+                           n_obstacles: int = RANDOM_N_OBSTACLES,
+                           n_pinches: int = RANDOM_N_PINCHES,
+                           radius_range: tuple[float, float] = (0.5, 1.2),
+                           pinch_spread: float = 0.6, beacon_prob: float = 0.75,
+                           n_route: int | None = None, max_tries: int = 20) -> World:
+    """A seeded random cluttered world whose planned route exists and whose every opening on
+    that route is at least ``min_opening`` wide (host-side numpy; deterministic per seed).
+
+    Workspace, start and goal as the fixed Cluttered world (RANDOM_LO/HI, RANDOM_START/GOAL).
+    Construction: (1) a random corridor start -> two random waypoints -> goal; (2) ``n_pinches``
+    pairs of circles across the corridor, opening widths uniform in [min_opening, min_opening +
+    pinch_spread], each with (probability ``beacon_prob``) two beacons 2.5 m to either side;
+    (3) circles of radius in ``radius_range`` at uniform random places until ``n_obstacles``
+    (or 4000 draws). Every circle keeps its surface at least min_opening / 2 from the corridor
+    (so a route exists), at least 0.5 m of barrier clearance from start and goal, and every
+    surface gap between two circles is either < d_robot (closed: the barrier discs overlap) or
+    >= min_opening. The route is then planned by :func:`calm_jax.planner.plan_route`; as any
+    collision-free route can only pass between two circles through an open gap, its narrowest
+    opening (:func:`narrowest_opening`) is >= min_opening by construction (checked; a failed
+    attempt is redrawn, up to ``max_tries``). Shapes are fixed by the arguments (K =
+    n_obstacles, B = 2 n_pinches, P = n_route or planner.N_ROUTE), so worlds stack as they are.
+    """
+    from calm_jax import planner
+
+    if min_opening < D_ROBOT + 2 * planner.PLAN_CLEARANCE:
+        raise ValueError(f"min_opening = {min_opening!r}: must be >= d_robot + 2 * planner "
+                         f"clearance = {D_ROBOT + 2 * planner.PLAN_CLEARANCE:.3f} m")
+    n_route = planner.N_ROUTE if n_route is None else n_route
+    lo, hi = np.asarray(RANDOM_LO), np.asarray(RANDOM_HI)
+    start, goal = np.asarray(RANDOM_START), np.asarray(RANDOM_GOAL)
+    r_lo, r_hi = radius_range
+    for attempt in range(max_tries):
+        rng = np.random.default_rng([int(seed), attempt])
+        corridor = np.array([start, (rng.uniform(5.0, 9.0), rng.uniform(-5.0, 5.0)),
+                             (rng.uniform(13.0, 17.0), rng.uniform(-5.0, 5.0)), goal])
+        cs, rs, beacons = [], [], []
+
+        def fits(cc, rr, cs=cs, rs=rs, corridor=corridor):
+            return (np.all(cc >= lo) and np.all(cc <= hi)
+                    and _polyline_dist(cc, corridor) - rr >= min_opening / 2 - 1e-9
+                    and min(np.linalg.norm(cc - start), np.linalg.norm(cc - goal))
+                    >= rr + D_ROBOT / 2 + 0.5
+                    and _gaps_ok(cc, rr, cs, rs, min_opening))
+
+        seg_len = np.linalg.norm(np.diff(corridor, axis=0), axis=-1)
+        cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+        for _ in range(n_pinches * 20):
+            if len(rs) >= 2 * n_pinches:
+                break
+            s = rng.uniform(2.0, cum[-1] - 2.0)
+            k = min(int(np.searchsorted(cum, s, side="right")) - 1, len(seg_len) - 1)
+            d = (corridor[k + 1] - corridor[k]) / seg_len[k]
+            point = corridor[k] + (s - cum[k]) * d
+            width = rng.uniform(min_opening, min_opening + pinch_spread)
+            rr = rng.uniform(0.7, 1.1)
+            pair = [np.asarray(x) for x in _opening_pair(point, d, width, rr)]
+            if not (fits(pair[0], rr) and fits(pair[1], rr)):
+                continue
+            cs += pair
+            rs += [rr, rr]
+            if rng.uniform() < beacon_prob:
+                beacons += [np.clip(np.asarray(x), lo, hi)
+                            for x in _opening_pair(point, d, 5.0 - 2 * rr, rr)]
+        for _ in range(4000):
+            if len(rs) >= n_obstacles:
+                break
+            cc, rr = rng.uniform(lo, hi), rng.uniform(r_lo, r_hi)
+            if fits(cc, rr):
+                cs.append(cc)
+                rs.append(rr)
+        plan = planner.plan_route(cs, rs, lo, hi, start, goal, n_route=n_route)
+        if not plan.ok:
+            continue
+        world = make_world(cs, rs, beacons if beacons else np.zeros((0, 2)), lo, hi, start,
+                           goal, plan.route[:plan.n_waypoints], n_obstacles=n_obstacles,
+                           n_beacons=2 * n_pinches, n_route=n_route)
+        if narrowest_opening(world) >= min_opening - 1e-9:
+            return world
+    raise ValueError(f"random_cluttered_world(seed={seed}): no valid world in {max_tries} "
+                     f"attempts (min_opening = {min_opening}, n_obstacles = {n_obstacles})")
+
+
+WORLD_BUILDERS["random"] = lambda wc: random_cluttered_world(wc.table_seed)
+"""``world=random``: a random cluttered world seeded by ``world.table_seed`` (WorldConf has no
+seed field of its own; the same seed keys the world's Lipschitz tables)."""

@@ -4,10 +4,10 @@
 calm_jax job configs at once to :func:`calm_jax.sweep.run_configs` (validation, grouping by
 static signature, ONE jit-compiled vmapped rollout per group), then runs each job through
 Hydra's own :func:`hydra.core.utils.run_job`, so every job folder still gets ``.hydra/``, its
-log and ``metrics.json``, callbacks run, and the returned ``JobReturn`` objects are the usual ones (an
-invalid job is FAILED with its ConfigError, the others COMPLETED). The task function picks its
-result, offered just before it runs (``calm_jax.sweep.offer``), by its resolved config
-(``calm_jax.sweep.take_precomputed``).
+log and ``metrics.json``, callbacks run, and the returned ``JobReturn`` objects are the usual
+ones (an invalid job is FAILED with its ConfigError, the others COMPLETED). Each job's result is
+offered (``calm_jax.sweep.offer``) just before it runs, and its task function takes it by its
+resolved config (``calm_jax.sweep.take_precomputed``).
 
 After the jobs it writes ``summary.csv`` at ``hydra.sweep.dir`` (one row per job, atomically)
 and logs how many compilations of the batched rollout the sweep made and its wall time.
