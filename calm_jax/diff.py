@@ -66,6 +66,12 @@ def surrogate_loss(theta, worlds, tables, params: RunParams, st: Static,
 
 
 @functools.cache
+def loss(st: Static):
+    """jit(surrogate_loss) for one static signature (cached)."""
+    return jax.jit(lambda th, w, t, p, vw: surrogate_loss(th, w, t, p, st, vw))
+
+
+@functools.cache
 def value_and_grad(st: Static):
     """jit(value_and_grad(surrogate_loss)) for one static signature (cached)."""
     return jax.jit(jax.value_and_grad(

@@ -219,8 +219,10 @@ def rollout(worlds: World, tables: LipschitzTables, p: RunParams, st: Static):
     """Scan one run over the horizon; worlds/tables stacked (W, ...). -> (metrics, records)."""
     world = _pick(worlds, p.world_index)
     key = jax.random.fold_in(jax.random.key(0), p.seed)
+    # checkpointed step: reverse mode keeps only the carry per step (no cost without AD)
+    body = jax.checkpoint(lambda c: step(c, key, world, tables, p, st))
     carry, recs = jax.lax.scan(
-        lambda c, _: step(c, key, world, tables, p, st), init_carry(world, p), None,
+        lambda c, _: body(c), init_carry(world, p), None,
         length=st.n_steps)
     return summarize(carry, world, st), recs
 

@@ -1,0 +1,72 @@
+"""Gradients through the rollout: central finite differences (float64) and finiteness."""
+
+import jax
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from jax.flatten_util import ravel_pytree
+
+from calm_jax import config as C
+from calm_jax import diff, sweep
+
+
+@pytest.fixture(scope="module", params=["r0", "r1", "r2"])
+def problem(request):
+    """A short rollout next to the first opening, where the filter is active."""
+    cfg = C.validate(C.replace(C.Config(), **{
+        "robot.name": request.param, "sim.horizon": 0.6, "world.start": [2.6, 0.3],
+        "robot.eps_scale": 1.2}))
+    g = sweep.build_group([(i, C.replace(cfg, seed=i)) for i in range(3)])
+    params = sweep.stack_params(g.params)
+    theta = diff.init_theta(jax.tree.map(lambda a: a[0], params))
+    return g, params, theta
+
+
+def test_init_theta_round_trips(problem):
+    g, params, theta = problem
+    p0 = jax.tree.map(lambda a: a[0], params)
+    back = diff.apply_theta(p0, theta)
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(p0), strict=True):
+        assert np.allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-9)
+
+
+def test_gradient_matches_central_differences(problem):
+    g, params, theta = problem
+    value, grad = diff.value_and_grad(g.static)(theta, g.worlds, g.tables, params, 100.0)
+    f = diff.loss(g.static)
+
+    def loss(th):
+        return f(th, g.worlds, g.tables, params, 100.0)
+
+    flat, unravel = ravel_pytree(theta)
+    gflat = np.asarray(ravel_pytree(grad)[0])
+    h = 1e-4
+    fd = np.array([(loss(unravel(flat + h * e)) - loss(unravel(flat - h * e))) / (2 * h)
+                   for e in np.eye(flat.size)])
+    assert np.isclose(float(value), float(loss(theta)))
+    assert np.linalg.norm(fd) > 1e-4  # the test would be vacuous with a flat loss
+    assert np.linalg.norm(gflat - fd) / np.linalg.norm(fd) < 1e-4
+
+
+@settings(max_examples=4, deadline=None)
+@given(st.lists(st.floats(-3.0, 3.0), min_size=7, max_size=7))
+def test_gradients_are_finite_for_random_parameters(problem, values):
+    g, params, theta = problem
+    flat, unravel = ravel_pytree(theta)
+    th = unravel(np.asarray(values, dtype=flat.dtype))
+    value, grad = diff.value_and_grad(g.static)(th, g.worlds, g.tables, params, 100.0)
+    assert np.isfinite(float(value))
+    assert np.all(np.isfinite(np.asarray(ravel_pytree(grad)[0])))
+
+
+def test_parametrisation_keeps_the_guarantee(problem):
+    """eps_scale >= 1 (P1 kept), v_max levels positive and non-decreasing, for any theta."""
+    g, params, theta = problem
+    flat, unravel = ravel_pytree(theta)
+    for v in (-50.0, 0.0, 50.0):
+        p = diff.apply_theta(jax.tree.map(lambda a: a[0], params),
+                             unravel(np.full(flat.shape, v)))
+        assert float(p.eps_scale) >= 1.0 and float(p.gamma) >= 0.0
+        vm = np.asarray(p.supervisor.v_maxs)
+        assert np.all(vm >= 0) and np.all(np.diff(vm) >= 0)
