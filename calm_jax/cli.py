@@ -59,6 +59,7 @@ def _app(cfg: DictConfig):
 
 def main() -> None:
     C.register_configs()
+    sweep.enable_compilation_cache()
     _app()
 
 

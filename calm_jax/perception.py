@@ -12,7 +12,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from calm_jax._math import safe_norm
+from calm_jax._math import safe_norm, safe_sqrt
 
 S_THRES = 2.0
 """Aggregate beacon magnitude above which sigma is at its lower plateau (paper: 2)."""
@@ -43,9 +43,9 @@ jax.tree_util.register_dataclass(
     Perception, data_fields=[f.name for f in dataclasses.fields(Perception)], meta_fields=[]
 )
 
-N_RINGS = 4
+N_RINGS = 3
 """Interior rings of eq. (18) (radii j / N_RINGS, j = 1..N_RINGS) plus the centre."""
-N_ANGLES = 24
+N_ANGLES = 16
 """Angles per ring in eq. (18)."""
 
 
@@ -55,11 +55,15 @@ def beacon_magnitude(x, beacons, beacon_mask, s_max):
     return jnp.sum(jnp.where(beacon_mask, jnp.clip(1.0 - d / s_max, 0.0, 1.0), 0.0))
 
 
-def noise_sigma(x, world, perc: Perception):
-    """Two-plateau noise level sigma(x) of Sec. VI-A; x (2,) -> ()."""
-    s = beacon_magnitude(x, world.beacons, world.beacon_mask, perc.s_max)
+def _sigma_of_magnitude(s, perc: Perception):
     frac = jnp.minimum(s, S_THRES) / S_THRES
     return perc.sigma_max + (perc.sigma_min - perc.sigma_max) * frac
+
+
+def noise_sigma(x, world, perc: Perception):
+    """Two-plateau noise level sigma(x) of Sec. VI-A; x (2,) -> ()."""
+    return _sigma_of_magnitude(beacon_magnitude(x, world.beacons, world.beacon_mask, perc.s_max),
+                               perc)
 
 
 def ring_offsets(n_rings: int = N_RINGS, n_angles: int = N_ANGLES) -> jax.Array:
@@ -87,9 +91,15 @@ def sigma_star(x_hat, world, perc: Perception, radius=None):
     sigma_max (P2). Hence sigma* >= sigma(z) for every z in the ball.
     """
     radius = perc.eps_max if radius is None else radius
-    pts = x_hat[None] + radius * ring_offsets()
-    ring_max = jnp.max(jax.vmap(lambda z: noise_sigma(z, world, perc))(pts))
-    d = safe_norm(x_hat[None] - world.beacons)
+    off = ring_offsets()  # (N, 2)
+    rel = x_hat[None] - world.beacons  # (B, 2)
+    # ||x_hat + radius o - c_r||^2 expanded: one fused (N, B) pass instead of (N, B, 2)
+    d2 = (jnp.sum(rel**2, -1)[None, :] + radius**2 * jnp.sum(off**2, -1)[:, None]
+          + 2 * radius * (off @ rel.T))
+    mags = jnp.clip(1.0 - safe_sqrt(d2) / perc.s_max, 0.0, 1.0)
+    s_min = jnp.min(jnp.sum(jnp.where(world.beacon_mask[None, :], mags, 0.0), -1))
+    ring_max = _sigma_of_magnitude(s_min, perc)  # sigma decreases with S: max sigma = min S
+    d = safe_norm(rel)
     n_near = jnp.sum(world.beacon_mask & (d < perc.s_max + radius))
     lip = (perc.sigma_max - perc.sigma_min) / S_THRES * n_near / perc.s_max
     return jnp.minimum(ring_max + lip * radius * ring_covering_radius(), perc.sigma_max)

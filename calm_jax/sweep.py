@@ -313,6 +313,21 @@ def take_precomputed(cfg) -> JobResult | None:
         return None
 
 
+def enable_compilation_cache(path: str | None = None) -> str | None:
+    """Turn on JAX's persistent compilation cache (``$CALM_JAX_CACHE`` or
+    ``~/.cache/calm_jax/xla``; ``CALM_JAX_CACHE=off`` disables it), so a second process with
+    the same shapes loads compiled rollouts instead of recompiling; -> the folder or None."""
+    import os
+
+    path = path or os.environ.get("CALM_JAX_CACHE") or os.path.expanduser("~/.cache/calm_jax/xla")
+    if path == "off":
+        return None
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
+
+
 def default_progress(msg: str) -> None:
     """Progress printer for long runs (stderr)."""
     print(f"[calm-jax] {msg}", file=sys.stderr, flush=True)
