@@ -3,7 +3,6 @@ the per-run summary of the running reductions kept by the rollout."""
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from calm_jax._math import safe_norm, safe_sqrt
@@ -32,12 +31,19 @@ def min_opening(p, c1, r1, c2, r2):
     return jnp.maximum(0.0, jnp.maximum(w1, w2))
 
 
+def closest_pair(h):
+    """Indices of the two smallest barrier values (two argmins: cheaper than top_k)."""
+    i = jnp.argmin(h)
+    j = jnp.argmin(jnp.where(jnp.arange(h.shape[0]) == i, jnp.inf, h))
+    return i, j
+
+
 def closest_pair_opening(p, world: World, h):
     """(w_min at p between the two obstacles with the smallest h, whether p lies in that
     opening: the line meets both circles and p is between them); h (K,) true barriers."""
-    _, idx = jax.lax.top_k(-h, 2)
-    c1, c2 = world.centers[idx[0]], world.centers[idx[1]]
-    r1, r2 = world.radii[idx[0]], world.radii[idx[1]]
+    i, j = closest_pair(h)
+    c1, c2 = world.centers[i], world.centers[j]
+    r1, r2 = world.radii[i], world.radii[j]
     (t1, s1), (t2, s2) = _chords(p, c1, r1, c2, r2)
     between = (t1 * t2 < 0) & (s1 > 0) & (s2 > 0)
     return min_opening(p, c1, r1, c2, r2), between

@@ -22,7 +22,7 @@ from calm_jax.barrier import barrier_terms
 from calm_jax.filter import safety_filter
 from calm_jax.lipschitz import LipschitzTables, envelope
 from calm_jax.margin import constraint_rows, margin_coefficients, robust_barrier, safety_margin
-from calm_jax.metrics import closest_pair_opening, effective_clearance, min_opening
+from calm_jax.metrics import closest_pair, closest_pair_opening, effective_clearance, min_opening
 from calm_jax.perception import Perception, eps_hat, estimate
 from calm_jax.planner import nominal_control, route_length, route_progress
 from calm_jax.world import World
@@ -231,10 +231,9 @@ def summarize(c: Carry, world: World, st: Static) -> dict:
     """Per-run metrics (DESIGN §5 keys) from the final carry; array-valued."""
     reached = (c.status & STATUS_REACHED) > 0
     h_all = barrier_terms(c.x, world)[0]
-    _, idx = jax.lax.top_k(-h_all, 2)
+    i, j = closest_pair(h_all)
     at = jnp.where((c.status & STATUS_DEADLOCK) > 0, c.stuck, c.x)
-    w_stuck = min_opening(at, world.centers[idx[0]], world.radii[idx[0]],
-                          world.centers[idx[1]], world.radii[idx[1]])
+    w_stuck = min_opening(at, world.centers[i], world.radii[i], world.centers[j], world.radii[j])
     w = jnp.where(reached, c.min_traversed, w_stuck)
     n = jnp.maximum(c.n_steps, 1)
     return dict(
