@@ -78,6 +78,31 @@ def bench_filter(k: int, batch: int, repeats: int, top_k: int = 4) -> dict:
     return out
 
 
+def bench_tables(name: str, world, cell: float = 0.5, n_pairs: int = 64) -> dict:
+    """Lipschitz table build: first call (compile + run) and a second (run) in seconds, the
+    table's size and the process's peak memory."""
+    from calm_jax.lipschitz import build_tables, grid_shape
+
+    times = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        tab = jax.block_until_ready(build_tables(jax.random.key(0), world, cell, n_pairs))
+        times.append(time.perf_counter() - t0)
+    nx, ny = grid_shape(world, cell)
+    return {"world": name, "cells": f"{nx}x{ny}", "obstacles": world.n_obstacles,
+            "n_pairs": n_pairs, "first_s": times[0], "warm_s": times[1],
+            "table_mib": tab.slopes.nbytes / 2**20, "peak_rss_mib": peak_rss_mib()}
+
+
+def _wide_world():
+    """The Gap world's obstacles in a 50 m x 50 m workspace: a 100 x 100-cell grid."""
+    from calm_jax.world import gap_world, make_world
+
+    g = jax.device_get(gap_world())
+    return make_world(g.centers, g.radii, g.beacons, (-10.0, -25.0), (40.0, 25.0), g.start,
+                      g.goal, g.route)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="calm-jax-bench", description=__doc__)
     ap.add_argument("--batches", default="1,64,1024,8192")
@@ -87,9 +112,21 @@ def main(argv=None) -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--filter-k", default="2,8,30", help="K values for the filter-alone mode")
     ap.add_argument("--filter-batch", type=int, default=1024)
+    ap.add_argument("--tables", action="store_true", help="also time the Lipschitz table build")
     ap.add_argument("--json", default=None, help="write all figures to this JSON file")
     a = ap.parse_args(argv)
-    rows, frows = [], []
+    rows, frows, trows = [], [], []
+    if a.tables:
+        from calm_jax.world import gap_world
+
+        print(f"{'tables':<10}{'cells':>9}{'K':>4}{'first s':>9}{'warm s':>8}{'MiB':>8}"
+              f"{'peak MiB':>10}")
+        for name, w in (("gap", gap_world()), ("100x100", _wide_world())):
+            t = bench_tables(name, w)
+            trows.append(t)
+            print(f"{name:<10}{t['cells']:>9}{t['obstacles']:>4}{t['first_s']:>9.2f}"
+                  f"{t['warm_s']:>8.2f}{t['table_mib']:>8.1f}{t['peak_rss_mib']:>10.0f}",
+                  flush=True)
     print(f"{'world':<10}{'robot':<6}{'batch':>7}{'compile s':>11}{'run s':>9}"
           f"{'M steps/s':>11}{'peak MiB':>10}")
     for world in a.worlds.split(","):
@@ -113,7 +150,8 @@ def main(argv=None) -> None:
             "machine": {"platform": platform.platform(), "processor": platform.processor(),
                         "cpu_count": __import__("os").cpu_count(), "python": sys.version},
             "jax": jax.__version__, "backend": jax.default_backend(),
-            "devices": [str(d) for d in jax.devices()], "rollout": rows, "filter": frows})
+            "devices": [str(d) for d in jax.devices()], "rollout": rows, "filter": frows,
+            "tables": trows})
 
 
 if __name__ == "__main__":
