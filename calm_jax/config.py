@@ -86,6 +86,26 @@ class SimConf:
 
 
 @dataclass
+class StudyConf:
+    """A seed study (``python -m calm_jax.study``): robots x random cluttered worlds x noise seeds,
+    run in chunks of worlds; the base config supplies perception, supervisor, sim and the
+    world's cell / n_pairs / certified."""
+
+    n: int = 1000  # total runs, enumerated world-major, then noise seed, then robot
+    robots: list[str] = field(default_factory=lambda: ["r0", "r1", "r2"])
+    seeds_per_world: int = 4  # noise seeds per (world, robot); shared by the robots
+    world_seed: int = 0  # worlds world_seed, world_seed + 1, ... (random_cluttered_world)
+    seed: int = 0  # noise seed of world i, seed index s: seed + i * seeds_per_world + s
+    min_opening: float = 1.75  # random worlds: narrowest opening on the route >= this [m]
+    n_obstacles: int = 36  # random worlds: circles per world
+    chunk_worlds: int = 16  # worlds (and their Lipschitz tables) in memory at once
+    table_batch: int = 2  # worlds whose tables are built in one vmap (memory of the build)
+    n_global_pairs: int = 2000  # pairs of the global constants (certified: only rounding)
+    out: str | None = None  # output folder (default: the Hydra run folder)
+    figure: bool = True  # write study.png
+
+
+@dataclass
 class Config:
     world: WorldConf = field(default_factory=WorldConf)
     robot: RobotConf = field(default_factory=RobotConf)
@@ -95,6 +115,7 @@ class Config:
     seed: int = 0
     seeds: int = 1  # a vectorised seed axis inside one job: seeds seed .. seed + seeds - 1
     experiment: Any = None  # set by experiment/ deltas (their name)
+    study: StudyConf | None = None  # set by +study=seeds (calm_jax.study)
 
 
 ROBOT_NAMES = ("r0", "r1", "r2")

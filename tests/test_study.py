@@ -1,0 +1,123 @@
+"""Seed studies: a tiny study writes its table, summary and figure, compiles once for all its
+chunks, and its per-run metrics equal those of the same runs through sweep.run_configs."""
+
+import csv
+import json
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from calm_jax import config as C
+from calm_jax import study, sweep
+from calm_jax.rollout import TRACES
+from calm_jax.world import narrowest_opening, random_cluttered_world
+
+SC = C.StudyConf(n=12, robots=["r0", "r1", "r2"], seeds_per_world=2, world_seed=5, seed=3,
+                 chunk_worlds=1, table_batch=1)
+BASE = C.replace(C.Config(), **{"sim.horizon": 2.0, "world.n_pairs": 8})
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study")
+    before = TRACES["batch_rollout"]
+    res = study.run_study(BASE, SC, progress=lambda msg: None)
+    traces = TRACES["batch_rollout"] - before
+    return res, study.write_study(res, out), traces
+
+
+def test_study_enumerates_robots_worlds_and_seeds():
+    runs = study.study_runs(SC)
+    assert len(runs) == 12 and {r.world_seed for r in runs} == {5, 6}
+    assert [r.robot for r in runs[:3]] == ["r0", "r1", "r2"]
+    assert [r.noise_seed for r in runs] == [3] * 3 + [4] * 3 + [5] * 3 + [6] * 3
+    assert len(study.study_runs(C.StudyConf(n=10, seeds_per_world=2))) == 10
+
+
+def test_tiny_study_writes_csv_summary_and_figure(tiny):
+    res, paths, traces = tiny
+    assert traces <= 1  # both chunks share one compiled rollout
+    with open(paths["csv"], newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 12 and tuple(rows[0]) == study.COLUMNS
+    w5 = narrowest_opening(random_cluttered_world(5))
+    assert float(rows[0]["narrowest_opening"]) == pytest.approx(w5)
+    s = json.loads(paths["summary"].read_text())
+    assert s["runs"] == 12 and s["worlds"] == 2 and set(s["robots"]) == {"r0", "r1", "r2"}
+    for e in s["robots"].values():
+        assert e["runs"] == 4
+        lo, hi = e["reached_goal"]["wilson95"]
+        assert 0.0 <= lo <= e["reached_goal"]["rate"] <= hi <= 1.0
+        assert e["collided"]["count"] == 0
+        assert set(sweep.METRIC_KEYS) <= set(e["metrics"])
+    assert s["timing"]["peak_rss_mib"] > 0
+    png = paths["figure"].read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+
+
+def test_study_metrics_equal_run_configs(tiny):
+    res, _, _ = tiny
+    for ws in (5,):  # world 6 runs the same code in the second chunk
+        rows = [r for r in res["rows"] if r["world_seed"] == ws]
+        cfgs = [C.replace(BASE, **{"world.name": "random", "world.table_seed": ws,
+                                   "robot.name": r["robot"], "seed": r["noise_seed"]})
+                for r in rows]
+        ref = sweep.run_configs(cfgs)
+        for row, rr in zip(rows, ref, strict=True):
+            assert rr.error is None
+            for k in sweep.METRIC_KEYS:
+                a, b = row[k], rr.metrics[k]
+                if isinstance(b, float) and not isinstance(b, bool):
+                    assert a == pytest.approx(b, rel=1e-9, abs=1e-9), (ws, row["robot"], k)
+                else:
+                    assert a == b, (ws, row["robot"], k)
+            assert row["status"] == rr.metrics["status"]
+
+
+def test_batched_tables_equal_build_tables():
+    """Same key, same world: the batched build (the study's settings, so its compiled builder
+    is shared with the study fixture) equals build_tables."""
+    from calm_jax.lipschitz import build_tables
+    from calm_jax.world import stack_worlds
+
+    w = random_cluttered_world(2)
+    wc = BASE.world
+    t = study.build_tables_batched([2], stack_worlds([w]), wc.cell, wc.n_pairs,
+                                   n_global_pairs=SC.n_global_pairs, batch=SC.table_batch)
+    ref = build_tables(jax.random.key(2), w, wc.cell, wc.n_pairs,
+                       n_global_pairs=SC.n_global_pairs)
+    np.testing.assert_allclose(t.slopes[0], ref.slopes, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(t.global_L[0], ref.global_L, rtol=1e-12, atol=1e-12)
+
+
+def test_a_world_that_cannot_be_built_is_reported_not_fatal(monkeypatch):
+    real = study.random_cluttered_world
+
+    def flaky(seed, **kw):
+        if seed == 6:
+            raise ValueError("no valid world")
+        return real(seed, **kw)
+
+    monkeypatch.setattr(study, "random_cluttered_world", flaky)
+    res = study.run_study(BASE, SC, progress=lambda msg: None)
+    bad = [r for r in res["rows"] if r["world_seed"] == 6]
+    assert len(bad) == 6 and all(r["status"] == ["world_failed"] for r in bad)
+    assert res["summary"]["failed_worlds"] == [6]
+    assert all(r["reached_goal"] is not None for r in res["rows"] if r["world_seed"] == 5)
+
+
+def test_wilson_interval_known_values():
+    lo, hi = study.wilson_interval(5, 10)
+    assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
+    assert study.wilson_interval(0, 4)[0] == 0.0
+    assert study.wilson_interval(0, 0) is None
+
+
+def test_bad_study_config_is_an_error_before_compiling():
+    with pytest.raises(C.ConfigError, match="study.robots"):
+        study.run_study(BASE, C.StudyConf(robots=["r9"]))
+    with pytest.raises(C.ConfigError, match="study.n"):
+        study.run_study(BASE, C.StudyConf(n=0))
+    assert math.isfinite(study.peak_rss_mib())
