@@ -12,8 +12,28 @@ resolved config (``calm_jax.sweep.take_precomputed``).
 After the jobs it writes ``summary.csv`` at ``hydra.sweep.dir`` (one row per job, atomically)
 and logs how many compilations of the batched rollout the sweep made and its wall time.
 
+Resume: a job is complete when its folder (``hydra.sweep.dir``/``hydra.sweep.subdir``) holds
+``metrics.json`` and the marker ``complete.json``, which the launcher writes (atomically) only
+AFTER the job's task function returned COMPLETED; the marker records the sha256 of the job's
+identity (:func:`calm_jax.sweep.job_key` of its resolved config) and of every output file
+(``metrics.json``, ``records.npz`` if any). Before batching, every job whose marker matches its
+resolved config and whose files still have the recorded hashes is skipped ("N of M jobs
+already complete, skipped"): it is not simulated again, but still goes through Hydra's
+``run_job`` (its ``.hydra/`` is rewritten, callbacks run) with a task function that returns its
+stored metrics without rewriting them, so its ``summary.csv`` row comes from its stored
+``metrics.json``. A sweep interrupted (Ctrl-C, kill) therefore resumes when the SAME command is
+rerun with the same ``hydra.sweep.dir`` (Hydra's default sweep dir is time-stamped: pass it
+explicitly to resume); a job interrupted between its ``metrics.json`` and its marker is simply
+recomputed. Options (``hydra.launcher.<name>=...``):
+
+- ``rerun`` (default false): true recomputes every job, complete or not.
+- ``summary_file`` (default ``summary.csv``; null: none), ``progress`` (default true).
+
+The job identity is the resolved config only: after changing the simulator's code, force a
+rerun with ``hydra.launcher.rerun=true``.
+
 Configs that are not calm_jax configs (Hydra's own launcher test suites, other apps) are not
-precomputed: their task function just runs, as with the basic launcher.
+precomputed (and never skipped): their task function just runs, as with the basic launcher.
 
 This module is imported by Hydra's plugin scan, so jax and calm_jax are imported lazily.
 """
@@ -22,7 +42,9 @@ This module is imported by Hydra's plugin scan, so jax and calm_jax are imported
 # it is in sys.modules, and dataclasses cannot resolve string annotations then.
 import copy
 import csv
+import hashlib
 import io
+import json
 import logging
 import os
 import time
@@ -50,6 +72,12 @@ log = logging.getLogger(__name__)
 CALM_KEYS = ("world", "robot", "perception", "supervisor", "sim", "seed")
 """Top-level keys every calm_jax job config has (calm_jax.config.Config)."""
 
+MARKER_FILE = "complete.json"
+"""Written in a job's folder after the job COMPLETED: sha256 of its job key and of its files."""
+METRICS_FILE = "metrics.json"  # = calm_jax.results.METRICS_FILE (not imported: jax-free scan)
+OUTPUT_FILES = (METRICS_FILE, "records.npz")
+"""Job outputs the marker vouches for (those present when the job completed)."""
+
 
 @dataclass
 class BatchedLauncherConf:
@@ -58,6 +86,8 @@ class BatchedLauncherConf:
     summary_file: str | None = "summary.csv"
     # print calm_jax progress (tables, compile + run times) to stderr
     progress: bool = True
+    # recompute every job, even those a previous run of the sweep completed
+    rerun: bool = False
 
 
 ConfigStore.instance().store(
@@ -86,13 +116,51 @@ class _Job:
     task_config: DictConfig | None = None  # resolved task config (calm_jax jobs only)
     key: str | None = None  # calm_jax.sweep.job_key of task_config
     result: Any = None  # calm_jax.sweep.JobResult
+    out_dir: Path | None = None  # the job's folder (absolute)
+    stored: dict | None = None  # metrics of a previous run that completed this job (skipped)
+
+
+def _sha256(data: bytes | str) -> str:
+    return hashlib.sha256(data.encode() if isinstance(data, str) else data).hexdigest()
+
+
+def _stored_metrics(out_dir: Path, key: str, record: bool) -> dict | None:
+    """The metrics a previous run wrote in out_dir for the job with this key, if that run
+    completed it (marker matches the key and every file its recorded hash); else None."""
+    try:
+        marker = json.loads((out_dir / MARKER_FILE).read_text())
+        if marker.get("job_key_sha256") != _sha256(key):
+            return None
+        files = marker["files"]
+        if METRICS_FILE not in files or (record and "records.npz" not in files):
+            return None
+        data = {}
+        for name, digest in files.items():
+            data[name] = (out_dir / name).read_bytes()
+            if _sha256(data[name]) != digest:
+                return None
+        metrics = json.loads(data[METRICS_FILE])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+    return metrics if isinstance(metrics, dict) else None
+
+
+def _stored_task(metrics: dict, idx: int, out_dir: Path) -> TaskFunction:
+    """Task function of a skipped job: its stored metrics (files left untouched)."""
+    def task(cfg: DictConfig) -> dict:
+        log.info(f"job {idx}: complete from an earlier run ({out_dir / METRICS_FILE}), skipped")
+        return metrics
+
+    return task
 
 
 class BatchedLauncher(Launcher):
-    def __init__(self, summary_file: str | None = "summary.csv", progress: bool = True) -> None:
+    def __init__(self, summary_file: str | None = "summary.csv", progress: bool = True,
+                 rerun: bool = False) -> None:
         super().__init__()
         self.summary_file = summary_file
         self.progress = progress
+        self.rerun = bool(rerun)
         self.config: DictConfig | None = None
         self.task_function: TaskFunction | None = None
         self.hydra_context: HydraContext | None = None
@@ -129,6 +197,13 @@ class BatchedLauncher(Launcher):
         return jobs
 
     @staticmethod
+    def _output_dir(sweep_config: DictConfig) -> Path:
+        """The job's folder as run_job makes it: hydra.sweep.dir / hydra.sweep.subdir."""
+        out = str(OmegaConf.select(sweep_config, "hydra.sweep.dir"))
+        out = os.path.join(out, str(OmegaConf.select(sweep_config, "hydra.sweep.subdir")))
+        return Path(os.path.abspath(out))
+
+    @staticmethod
     def _resolved_task_config(sweep_config: DictConfig) -> DictConfig | None:
         """The job's task config (what run_job hands the task function: the config without
         ``hydra``), with interpolations resolved under the job's own HydraConfig (runtime
@@ -143,10 +218,9 @@ class BatchedLauncher(Launcher):
         orig = hc.cfg
         try:
             cfg = copy.deepcopy(sweep_config)
-            out = str(OmegaConf.select(cfg, "hydra.sweep.dir"))
-            out = os.path.join(out, str(OmegaConf.select(cfg, "hydra.sweep.subdir")))
+            out = BatchedLauncher._output_dir(cfg)
             with read_write(cfg.hydra.runtime), open_dict(cfg.hydra.runtime):
-                cfg.hydra.runtime.output_dir = os.path.abspath(out)
+                cfg.hydra.runtime.output_dir = str(out)
             hc.set_config(cfg)
             return OmegaConf.create(OmegaConf.to_container(task, resolve=True))
         except Exception as e:  # unresolvable here: the task function runs it on its own
@@ -173,36 +247,44 @@ class BatchedLauncher(Launcher):
         jobs = self._compose(job_overrides, initial_job_idx)
         for job in jobs:
             job.task_config = self._resolved_task_config(job.sweep_config)
+            if job.task_config is not None:
+                try:
+                    job.out_dir = self._output_dir(job.sweep_config)
+                except Exception:  # unresolvable here: never skipped, never marked
+                    job.out_dir = None
         calm = [j for j in jobs if j.task_config is not None]
 
         sweep = None
         compiles_before = 0
+        n_skipped = 0
         if calm:
             from calm_jax import sweep  # heavy (jax): only when there is calm_jax work
 
             compiles_before = sweep.compile_count()
-            self._precompute(sweep, calm)
+            for job in calm:
+                try:
+                    job.key = sweep.job_key(job.task_config)
+                except Exception:  # its task function re-raises the problem
+                    job.key = None
+            if not self.rerun:
+                n_skipped = self._find_complete(calm)
+                if n_skipped:
+                    log.info(f"{n_skipped} of {len(jobs)} jobs already complete, skipped "
+                             "(hydra.launcher.rerun=true recomputes them)")
+            todo = [j for j in calm if j.stored is None]
+            if todo:
+                self._precompute(sweep, todo)
 
         runs: list[JobReturn] = []
-        for job in jobs:
-            if sweep is not None and job.key is not None and job.result is not None:
-                # offered per job just before it runs, so identical jobs (e.g. every
-                # one-at-a-time axis at its default value) each find their result
-                sweep.offer(job.key, job.result)
-            ret = run_job(
-                hydra_context=self.hydra_context,
-                task_function=self.task_function,
-                config=job.sweep_config,
-                job_dir_key="hydra.sweep.dir",
-                job_subdir_key="hydra.sweep.subdir",
-            )
-            if sweep is not None and job.key is not None:
-                left = sweep.withdraw(job.key)
-                if left is not None and ret.status == JobStatus.COMPLETED:
-                    log.warning(f"job {job.idx}: its precomputed result was not used (the task "
-                                "config differs from the one batched); it ran on its own")
-            runs.append(ret)
-            configure_log(self.config.hydra.hydra_logging, self.config.hydra.verbose)
+        try:
+            for job in jobs:
+                runs.append(self._run_one(sweep, job))
+                configure_log(self.config.hydra.hydra_logging, self.config.hydra.verbose)
+        except KeyboardInterrupt:
+            log.warning(f"Interrupted after {len(runs)} of {len(jobs)} jobs; every job folder "
+                        "holds either its complete results or none: rerun the same command "
+                        f"(hydra.sweep.dir={sweep_dir}) to run only the jobs not yet complete")
+            raise
 
         if calm:
             compiles = sweep.compile_count() - compiles_before
@@ -210,12 +292,75 @@ class BatchedLauncher(Launcher):
             summary = self._write_summary(sweep, sweep_dir, jobs, runs)
             n_failed = sum(r.status == JobStatus.FAILED for r in runs)
             log.info(
-                f"Batched sweep: {len(jobs)} jobs ({len(calm)} calm_jax, {n_failed} failed), "
+                f"Batched sweep: {len(jobs)} jobs ({len(calm)} calm_jax, {n_failed} failed"
+                + (f", {n_skipped} already complete" if n_skipped else "") + "), "
                 f"{compiles} compilation{'s' if compiles != 1 else ''} of the batched rollout, "
                 f"wall time {wall:.1f} s"
                 + (f", summary {summary}" if summary else "")
             )
         return runs
+
+    def _find_complete(self, calm: list[_Job]) -> int:
+        """Set ``stored`` of every job a previous run completed; -> how many."""
+        n = 0
+        for job in calm:
+            if job.key is None or job.out_dir is None:
+                continue
+            record = bool(OmegaConf.select(job.task_config, "sim.record", default=False))
+            job.stored = _stored_metrics(job.out_dir, job.key, record)
+            n += job.stored is not None
+        return n
+
+    def _run_one(self, sweep, job: _Job) -> JobReturn:
+        """Run one job through Hydra's run_job: a skipped job returns its stored metrics; any
+        other calm_jax job loses its old marker first and gets a new one once COMPLETED."""
+        task_function = self.task_function
+        if job.stored is not None:
+            task_function = _stored_task(job.stored, job.idx, job.out_dir)
+        elif job.key is not None and job.out_dir is not None:
+            self._unmark(job.out_dir)
+            if job.result is not None:
+                # offered per job just before it runs, so identical jobs (e.g. every
+                # one-at-a-time axis at its default value) each find their result
+                sweep.offer(job.key, job.result)
+        ret = run_job(
+            hydra_context=self.hydra_context,
+            task_function=task_function,
+            config=job.sweep_config,
+            job_dir_key="hydra.sweep.dir",
+            job_subdir_key="hydra.sweep.subdir",
+        )
+        if job.stored is None and job.key is not None:
+            left = sweep.withdraw(job.key)
+            if left is not None and ret.status == JobStatus.COMPLETED:
+                log.warning(f"job {job.idx}: its precomputed result was not used (the task "
+                            "config differs from the one batched); it ran on its own")
+            if ret.status == JobStatus.COMPLETED and job.out_dir is not None:
+                self._mark_complete(job)
+        return ret
+
+    @staticmethod
+    def _unmark(out_dir: Path) -> None:
+        """Before a job (re)runs: drop its marker, so a run interrupted while it replaces the
+        files never looks complete, and temporary files a killed writer left behind."""
+        (out_dir / MARKER_FILE).unlink(missing_ok=True)
+        for name in (*OUTPUT_FILES, MARKER_FILE):
+            for tmp in out_dir.glob(f".{name}.*.tmp"):  # calm_jax.results.write_atomic's
+                tmp.unlink(missing_ok=True)
+
+    @staticmethod
+    def _mark_complete(job: _Job) -> None:
+        """Write the job's marker (atomically), after its files: sha256 of its key and files."""
+        from calm_jax import results
+
+        files = {name: _sha256((job.out_dir / name).read_bytes())
+                 for name in OUTPUT_FILES if (job.out_dir / name).is_file()}
+        if METRICS_FILE not in files:  # not a calm_jax.cli task function: nothing to resume
+            return
+        marker = {"job_key_sha256": _sha256(job.key), "files": files,
+                  "job": job.idx, "overrides": job.overrides}
+        results.write_atomic(job.out_dir / MARKER_FILE,
+                             (json.dumps(marker, indent=2) + "\n").encode())
 
     def _precompute(self, sweep, calm: list[_Job]) -> None:
         progress = sweep.default_progress if self.progress else None
@@ -226,10 +371,6 @@ class BatchedLauncher(Launcher):
             return
         for job, res in zip(calm, results, strict=True):
             job.result = res
-            try:
-                job.key = sweep.job_key(job.task_config)
-            except Exception:  # its task function re-raises the problem
-                job.key = None
 
     # -- summary --------------------------------------------------------------------------
 

@@ -1,0 +1,176 @@
+"""Resume and skip in the batched launcher: an interrupted sweep loses nothing.
+
+Every sweep is the same 6-job multirun of the ``calm-jax`` console script (1 s horizon), run as
+a subprocess. A reference sweep runs once (module fixture); the other tests copy its folder or
+start their own and compare every ``metrics.json`` with it (the run is deterministic, so equal
+means bit-identical floats).
+"""
+
+import csv
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from calm_jax import sweep
+
+CLI = shutil.which("calm-jax") or str(Path(sys.executable).parent / "calm-jax")
+ARGS = ["robot=r0,r1,r2", "seed=0,1", "sim.horizon=1.0"]
+N_JOBS = 6
+MARKER = "complete.json"
+DESIGN_KEYS = set(sweep.METRIC_KEYS) | {"world", "robot", "seed"}
+TIMEOUT = 300
+
+
+def _sweep(d: Path, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run([CLI, "-m", *ARGS, f"hydra.sweep.dir={d}", *extra], cwd=d.parent,
+                          text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                          timeout=TIMEOUT)
+
+
+def _metrics(d: Path) -> dict[int, dict]:
+    return {i: json.loads((d / str(i) / "metrics.json").read_text()) for i in range(N_JOBS)}
+
+
+def _mtimes(d: Path, jobs, names=("metrics.json", MARKER)) -> dict:
+    return {(i, n): (d / str(i) / n).stat().st_mtime_ns for i in jobs for n in names}
+
+
+def _summary(d: Path) -> list[dict]:
+    with open(d / "summary.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> tuple[Path, dict[int, dict]]:
+    """An uninterrupted sweep: -> (its folder, its metrics per job)."""
+    d = tmp_path_factory.mktemp("resume") / "reference"
+    p = _sweep(d)
+    assert p.returncode == 0, p.stdout
+    assert "already complete" not in p.stdout
+    ms = _metrics(d)
+    assert all(DESIGN_KEYS <= set(m) for m in ms.values())
+    assert all((d / str(i) / MARKER).is_file() for i in range(N_JOBS))
+    return d, ms
+
+
+def _copy(reference, tmp_path: Path, name: str) -> Path:
+    d = tmp_path / name
+    shutil.copytree(reference[0], d)  # copy2: mtimes kept
+    return d
+
+
+def test_rerun_skips_complete_jobs_and_recomputes_the_others(reference, tmp_path):
+    d = _copy(reference, tmp_path, "a")
+    for i in (1, 4):
+        (d / str(i) / "metrics.json").unlink()
+        (d / str(i) / MARKER).unlink()
+    kept = [0, 2, 3, 5]
+    before = _mtimes(d, kept)
+    p = _sweep(d)
+    assert p.returncode == 0, p.stdout
+    assert "4 of 6 jobs already complete, skipped" in p.stdout
+    for i in kept:
+        assert f"job {i}: complete from an earlier run" in p.stdout
+    for i in (1, 4):
+        assert f"job {i}: complete from an earlier run" not in p.stdout
+    assert "6 jobs (6 calm_jax, 0 failed, 4 already complete), 1 compilation" in p.stdout
+    assert _mtimes(d, kept) == before  # the skipped jobs' files were not rewritten
+    assert _metrics(d) == reference[1]  # the two recomputed in a batch of 2: bit-identical
+    rows = _summary(d)
+    assert [r["job"] for r in rows] == [str(i) for i in range(N_JOBS)]
+    assert all(r["status"] == "COMPLETED" for r in rows)
+    for i, r in enumerate(rows):
+        assert float(r["min_true_h"]) == reference[1][i]["min_true_h"]
+        assert r["robot"] == reference[1][i]["robot"]
+
+
+def test_complete_sweep_is_skipped_and_rerun_true_recomputes_everything(reference, tmp_path):
+    d = _copy(reference, tmp_path, "c")
+    before = _mtimes(d, range(N_JOBS))
+    p = _sweep(d)
+    assert p.returncode == 0, p.stdout
+    assert "6 of 6 jobs already complete, skipped" in p.stdout
+    assert "0 compilations of the batched rollout" in p.stdout
+    assert _mtimes(d, range(N_JOBS)) == before
+    assert len(_summary(d)) == N_JOBS
+
+    p = _sweep(d, "hydra.launcher.rerun=true")
+    assert p.returncode == 0, p.stdout
+    assert "already complete" not in p.stdout
+    assert "6 jobs (6 calm_jax, 0 failed), 1 compilation" in p.stdout
+    after = _mtimes(d, range(N_JOBS))
+    assert all(after[k] != before[k] for k in before)  # every file rewritten
+    assert _metrics(d) == reference[1]
+
+
+def _assert_no_partial_results(d: Path) -> int:
+    """Every job folder holds no metrics.json or a whole one; -> how many are marked complete."""
+    n_marked = 0
+    for i in range(N_JOBS):
+        m = d / str(i) / "metrics.json"
+        if m.exists():
+            metrics = json.loads(m.read_text())  # never half-written
+            assert DESIGN_KEYS <= set(metrics), (i, DESIGN_KEYS - set(metrics))
+        marker = d / str(i) / MARKER
+        if marker.exists():
+            assert m.exists()
+            assert set(json.loads(marker.read_text())) >= {"job_key_sha256", "files"}
+            n_marked += 1
+    return n_marked
+
+
+def _interrupt(d: Path, log: Path, sig: int, trigger) -> str:
+    """Start the sweep into d, send sig once ``trigger()`` holds (polled while it runs);
+    -> its output. Fails if the sweep ended before the signal landed."""
+    with open(log, "w") as f:
+        proc = subprocess.Popen([CLI, "-m", *ARGS, f"hydra.sweep.dir={d}"], cwd=d.parent,
+                                stdout=f, stderr=subprocess.STDOUT)
+        try:
+            deadline = time.monotonic() + TIMEOUT
+            sent = False
+            while proc.poll() is None and time.monotonic() < deadline:
+                if d.is_dir() and trigger():
+                    proc.send_signal(sig)
+                    sent = True
+                    break
+                time.sleep(0.002)
+            rc = proc.wait(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    out = log.read_text()
+    assert sent and rc != 0, f"the sweep ended before the signal landed:\n{out}"
+    return out
+
+
+def test_interrupted_sweep_resumes_to_the_same_results(reference, tmp_path):
+    """kill -9 as soon as the first metrics.json lands; rerun, Ctrl-C (SIGINT) as soon as
+    that rerun completes a job; rerun to completion: every job equals the reference."""
+    d = tmp_path / "interrupted"
+    _interrupt(d, tmp_path / "kill.log", signal.SIGKILL,
+               lambda: any(d.glob("*/metrics.json")))
+    n_marked = _assert_no_partial_results(d)
+    assert n_marked < N_JOBS, "the signal landed after the last job"
+
+    marked = set(d.glob(f"*/{MARKER}"))
+    out = _interrupt(d, tmp_path / "int.log", signal.SIGINT,
+                     lambda: bool(set(d.glob(f"*/{MARKER}")) - marked))
+    if n_marked:
+        assert f"{n_marked} of 6 jobs already complete, skipped" in out, out
+    assert "Interrupted after" in out, out
+    n_marked = _assert_no_partial_results(d)
+    assert len(marked) < n_marked < N_JOBS, (marked, n_marked)
+
+    p = _sweep(d)
+    assert p.returncode == 0, p.stdout
+    assert f"{n_marked} of 6 jobs already complete, skipped" in p.stdout
+    assert _assert_no_partial_results(d) == N_JOBS
+    assert not list(d.glob("*/.*.tmp"))  # a killed writer's temporary files are gone
+    assert _metrics(d) == reference[1]  # bit-identical to the uninterrupted sweep
+    assert len(_summary(d)) == N_JOBS
