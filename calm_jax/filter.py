@@ -397,21 +397,33 @@ def safety_filter(
     half_widths = jnp.asarray(2.0 * math.pi / n_ring * shrink ** np.arange(refine_rounds), dtype)
     offsets = jnp.linspace(-1.0, 1.0, n_refine, dtype=dtype)
 
+    # The search directions carry no derivative (stop_gradient); derivatives come from the
+    # winning closed-form candidate or, at a smooth stationary point, from the implicit
+    # function theorem (below).
     def refine(best, half_width):
-        return _merge(best, on_rays_uncapped(best.theta[0] + half_width * offsets), rtol), None
+        theta = jax.lax.stop_gradient(best.theta[0])
+        return _merge(best, on_rays_uncapped(theta + half_width * offsets), rtol), None
 
     best, _ = jax.lax.scan(refine, best, half_widths)
     newton_window = 2.0 * math.pi / n_ring * shrink**refine_rounds
 
     def newton(best, _):
-        theta = best.theta[0]
-        slope, curvature = _cost_derivatives(theta, rows, u_nom, reach)
+        theta = jax.lax.stop_gradient(best.theta[0])
+        slope, curvature = jax.lax.stop_gradient(_cost_derivatives(theta, rows, u_nom, reach))
         theta = _newton_direction(theta, slope, curvature, newton_window)
         return _merge(best, on_rays_uncapped(theta[None]), rtol), None
 
     best, _ = jax.lax.scan(newton, best, None, length=newton_steps)
 
-    rho, theta = best.rho[0], best.theta[0]
+    # At a stationary point of f (f' = 0, f'' > 0) the optimum moves as d theta = -d f' / f''.
+    # Attach that derivative to the (unchanged) value of theta.
+    theta_value = jax.lax.stop_gradient(best.theta[0])
+    slope, curvature = _cost_derivatives(theta_value, rows, u_nom, reach)
+    smooth = (curvature > 0) & jnp.isfinite(curvature) & jnp.isfinite(slope)
+    step = jnp.where(smooth, -slope / jnp.where(smooth, curvature, 1.0), 0.0)
+    stationary = smooth & (jnp.abs(jax.lax.stop_gradient(step)) <= newton_window)
+    theta = jnp.where(stationary, theta_value + (step - jax.lax.stop_gradient(step)), best.theta[0])
+    rho = _on_ray(theta, best.cap[0], rows, u_nom, reach, rtol).rho
     u_polar = jnp.clip(rho * jnp.stack([jnp.cos(theta), jnp.sin(theta)]), -v, v)
 
     # The box projection of u_nom minimises over the box; if it is feasible it is the optimum

@@ -27,8 +27,9 @@ MARGIN = 1e-3  # feasibility is compared only where it is robust to this relativ
 # Random instances.
 
 
-def _instance(rng, cone, k_max=K_MAX):
-    """One random instance, padded to k_max rows with masked garbage.
+def _instance(rng, cone, k_max=K_MAX, degenerate=True):
+    """One random instance, padded to k_max rows with masked garbage; ``degenerate`` adds
+    coincident, parallel, opposite and zero rows and boundary cases now and then.
 
     Returns dict(u_nom (2,), G (k_max, 2), c, b, mask (k_max,), v ()); the live rows come first.
     """
@@ -51,18 +52,18 @@ def _instance(rng, cone, k_max=K_MAX):
     else:  # lines through random points of (a bit more than) the box
         p = rng.uniform(-1.3 * v, 1.3 * v, (K, 2))
         c = np.einsum("ij,ij->i", G, p) - b * np.linalg.norm(p, axis=1)
-    # Degenerate rows.
-    if K >= 2 and rng.random() < 0.15:  # coincident rows
+    p = 1.0 if degenerate else 0.0
+    if K >= 2 and rng.random() < 0.15 * p:  # coincident rows
         G[1], c[1], b[1] = G[0], c[0], b[0]
-    if K >= 3 and rng.random() < 0.15:  # parallel rows
+    if K >= 3 and rng.random() < 0.15 * p:  # parallel rows
         G[2], c[2] = G[0] * rng.uniform(0.5, 2.0), c[0] * rng.uniform(0.5, 2.0)
-    if K >= 4 and rng.random() < 0.15:  # opposite rows (a strip)
+    if K >= 4 and rng.random() < 0.15 * p:  # opposite rows (a strip)
         G[3], c[3] = -G[0], -c[0] - rng.uniform(0.0, 1.0) * v * gn[0]
-    if rng.random() < 0.1:  # a zero row, inert or infeasible
+    if rng.random() < 0.1 * p:  # a zero row, inert or infeasible
         k = rng.integers(K)
         G[k], b[k] = 0.0, 0.0
         c[k] = rng.choice([-0.5, 0.0, 0.1])
-    if rng.random() < 0.05:  # exactly one active row
+    if rng.random() < 0.05 * p:  # u_nom exactly on a boundary
         c[0] = G[0] @ u_nom - b[0] * np.linalg.norm(u_nom)
     pad = k_max - K
     return dict(
@@ -466,10 +467,10 @@ _TARGET = np.array([0.3, -0.2])
 
 def _loss(u_nom, G, c, b, mask, v):
     out = safety_filter(u_nom, G, c, v, b, mask=mask, top_k=4)
-    return jnp.sum((out.u - _TARGET) ** 2) + jnp.sum(out.u)
+    return jnp.sum((out.u - _TARGET) ** 2) + jnp.sum(out.u), out.feasible
 
 
-_grads = jax.jit(jax.vmap(jax.grad(_loss, argnums=(0, 1, 2, 3))))
+_grads = jax.jit(jax.vmap(jax.grad(_loss, argnums=(0, 1, 2, 3), has_aux=True)))
 
 
 def test_gradients_are_finite_and_right_for_a_projection():
@@ -480,7 +481,7 @@ def test_gradients_are_finite_and_right_for_a_projection():
     # one active half-plane g . u >= 1: u = u_nom + (1 - g . u_nom) g / |g|^2
     g, u_nom = np.array([1.0, 2.0]), np.array([0.1, -0.3])
     insts.append(_padded(u_nom, [g], [1.0], 10.0))
-    d_unom, d_G, d_c, d_b = _grads(*_args(_batch(insts)))
+    (d_unom, d_G, d_c, d_b), _ = _grads(*_args(_batch(insts)))
     for d in (d_unom, d_G, d_c, d_b):
         assert np.all(np.isfinite(d))
     u = u_nom + (1.0 - g @ u_nom) * g / (g @ g)
@@ -488,6 +489,41 @@ def test_gradients_are_finite_and_right_for_a_projection():
     np.testing.assert_allclose(d_c[-1, 0], dL_du @ g / (g @ g), atol=1e-9)
     np.testing.assert_allclose(d_unom[-1], dL_du - (dL_du @ g) * g / (g @ g), atol=1e-9)
     np.testing.assert_allclose(d_c[-1, 1:], 0.0, atol=0)  # masked rows get no gradient
+
+
+_losses = jax.jit(jax.vmap(_loss))
+
+
+def test_gradients_match_finite_differences():
+    """On generic feasible instances (no coincident rows) the derivative is the one of the
+    optimum: closed-form candidates, or the implicit-function derivative at a smooth cone
+    optimum. (Finite differences of the filter itself are accurate to ~1e-4; kinks are rare.
+    The least-violating input of an infeasible problem has no meaningful derivative.)"""
+    rng = np.random.default_rng(8)
+    insts = [_instance(rng, n % 2 == 1, k_max=K_SMALL, degenerate=False) for n in range(120)]
+    batch = _batch(insts)
+    grads, feasible = _grads(*_args(batch))
+    d_unom, _, d_c, d_b = (np.asarray(d) for d in grads)
+    h, ad, fd = 1e-6, [], []
+    for key, d in (("u_nom", d_unom), ("c", d_c), ("b", d_b)):
+        for j in range(batch[key].shape[1]):
+            plus, minus = dict(batch), dict(batch)
+            plus[key], minus[key] = batch[key].copy(), batch[key].copy()
+            plus[key][:, j] += h
+            minus[key][:, j] -= h
+            diff = (_losses(*_args(plus))[0] - _losses(*_args(minus))[0]) / (2 * h)
+            live = np.asarray(feasible) & (batch["mask"][:, j] | (key == "u_nom"))
+            ad.append(d[live, j])
+            fd.append(np.asarray(diff)[live])
+    ad, fd = np.concatenate(ad), np.concatenate(fd)
+    err = np.abs(ad - fd) / (1.0 + np.abs(fd))
+    print(
+        f"\ngrad vs FD: {err.size} entries, median err {np.median(err):.1e}, "
+        f"{np.mean(err > 1e-3):.2%} above 1e-3, max {err.max():.1e}"
+    )
+    assert err.size > 500
+    assert np.mean(err > 1e-3) < 0.01
+    assert np.median(err) < 1e-6
 
 
 def test_one_trace_for_equal_shapes():
