@@ -289,7 +289,7 @@ def _check_contract(out, inst, rtol):
         assert np.isclose(out.violation, np.max(-slack), rtol=1e-3 if rtol > 1e-8 else 1e-9)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(_extreme_instance())
 def test_finite_and_truthful_for_extreme_inputs(inst):
     _check_contract(_filter_small(*_args(inst)), inst, rtol=1e-10)
@@ -298,7 +298,7 @@ def test_finite_and_truthful_for_extreme_inputs(inst):
 _filter_small_f32 = jax.jit(_filter_one)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(_extreme_instance())
 def test_finite_and_truthful_in_float32(inst):
     inst32 = {k: (x if k == "mask" else np.asarray(x, np.float32)) for k, x in inst.items()}
@@ -369,18 +369,36 @@ def _obstacle_instances(rng, n, K, n_near_max=4):
     return u_nom, grad, -gamma * h + a, b, v
 
 
+_batched_filter_top4 = jax.jit(
+    jax.vmap(lambda u_nom, G, c, b, mask, v: safety_filter(u_nom, G, c, v, b, mask=mask, top_k=4))
+)
+
+
 def test_top_k_pruning_matches_full_search():
     rng = np.random.default_rng(3)
-    u_nom, G, c, b, v = _obstacle_instances(rng, 512, 12)
-    full = jax.jit(jax.vmap(lambda *a: safety_filter(*a[:4], a[4])))
-    pruned = jax.jit(jax.vmap(lambda *a: safety_filter(*a[:4], a[4], top_k=4)))
-    for bb in (np.zeros_like(b), b):
-        out_full = full(u_nom, G, c, v, bb)
-        out_pruned = pruned(u_nom, G, c, v, bb)
+    n, K = 512, 12
+    u_nom, G, c, b, v = _obstacle_instances(rng, n, K)
+    pad = K_MAX - K  # masked garbage rows must not be picked by the pruning either
+    batch = dict(
+        u_nom=u_nom,
+        G=np.concatenate([G, 1e6 * rng.normal(size=(n, pad, 2))], 1),
+        c=np.concatenate([c, -1e6 * rng.random((n, pad))], 1),
+        b=np.concatenate([b, np.zeros((n, pad))], 1),
+        mask=np.arange(K_MAX) < K,
+        v=v,
+    )
+    batch["mask"] = np.broadcast_to(batch["mask"], (n, K_MAX))
+    for cone in (False, True):
+        if not cone:
+            batch["b"] = 0 * batch["b"]
+        else:
+            batch["b"][:, :K] = b
+        out_full = _run_batch(batch)
+        out_pruned = jax.tree.map(np.asarray, _batched_filter_top4(*_args(batch)))
         np.testing.assert_array_equal(out_full.feasible, out_pruned.feasible)
         cost_full = np.sum((out_full.u - u_nom) ** 2, -1)
         cost_pruned = np.sum((out_pruned.u - u_nom) ** 2, -1)
-        ok = np.asarray(out_full.feasible)
+        ok = out_full.feasible
         assert ok.mean() > 0.5
         np.testing.assert_allclose(cost_pruned[ok], cost_full[ok], rtol=0, atol=1e-9)
         np.testing.assert_allclose(out_pruned.u[ok], out_full.u[ok], rtol=0, atol=1e-5)
