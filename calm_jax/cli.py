@@ -47,6 +47,10 @@ def run_job(cfg: DictConfig) -> dict:
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def _app(cfg: DictConfig):
+    if cfg.get("study") is not None:  # calm-jax +study=seeds study.n=10000 ...
+        from calm_jax.study import _main_app
+
+        return _main_app(cfg)
     try:
         return run_job(cfg)
     except C.ConfigError as e:

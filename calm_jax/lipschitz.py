@@ -17,6 +17,7 @@ closed form for circular barriers: L(L_f h) = 0, L(h) = 1, L(L_g h) = 1 / max(R_
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -114,8 +115,21 @@ def build_tables(key, world: World, cell: float = 0.5, n_pairs: int = 64, *,
 
     Each cell draws n_pairs pairs uniformly inside the cell (deterministic for a given key);
     slopes are computed with vmap over cells, pairs and obstacles. Shapes: see LipschitzTables.
+    The grid size comes from the workspace (host-side); the build itself is one compiled call
+    per (grid, K, n_pairs) shape, reused across worlds.
     """
     nx, ny = grid_shape(world, cell)
+    return build_tables_on_grid(key, world, jnp.asarray(cell, world.lo.dtype), nx=nx, ny=ny,
+                                n_pairs=n_pairs, n_global_pairs=n_global_pairs,
+                                certified=certified)
+
+
+@functools.partial(jax.jit, static_argnames=("nx", "ny", "n_pairs", "n_global_pairs",
+                                             "certified"))
+def build_tables_on_grid(key, world: World, cell, *, nx: int, ny: int, n_pairs: int,
+                         n_global_pairs: int, certified: bool) -> LipschitzTables:
+    """:func:`build_tables` on a given (nx, ny) grid from world.lo; traceable, so it vmaps
+    over stacked worlds that share the grid shape."""
     kg, kp = jax.random.split(key)
     ix, iy = jnp.meshgrid(jnp.arange(nx), jnp.arange(ny), indexing="ij")
     cell_index = jnp.stack([ix, iy], -1).astype(world.lo.dtype)
@@ -134,12 +148,12 @@ def build_tables(key, world: World, cell: float = 0.5, n_pairs: int = 64, *,
         return s.T  # (3, N)
 
     per_cell = jax.vmap(jax.vmap(cell_obstacle, (None, None, 0, 0, 0)), (0, 0, None, None, None))
-    per_grid = jax.jit(jax.vmap(per_cell, (0, 0, None, None, None)))
+    per_grid = jax.vmap(per_cell, (0, 0, None, None, None))
     slopes = per_grid(pts, corners, world.centers, world.radii, radius_b)
     slopes = jnp.where(world.obstacle_mask[None, None, :, None, None], slopes, 0.0)
     return LipschitzTables(
         global_L=global_constants(kg, world, n_global_pairs, certified=certified),
-        slopes=slopes, origin=world.lo, cell=jnp.asarray(cell, dtype=world.lo.dtype),
+        slopes=slopes, origin=world.lo, cell=cell,
     )
 
 

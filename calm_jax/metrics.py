@@ -31,17 +31,20 @@ def min_opening(p, c1, r1, c2, r2):
     return jnp.maximum(0.0, jnp.maximum(w1, w2))
 
 
-def closest_pair(h):
-    """Indices of the two smallest barrier values (two argmins: cheaper than top_k)."""
+def closest_pair(h, world: World):
+    """The obstacle with the smallest barrier value and, among those leaving an opening of at
+    least d_robot to it (a closed pair of touching circles is no opening), the next one."""
     i = jnp.argmin(h)
-    j = jnp.argmin(jnp.where(jnp.arange(h.shape[0]) == i, jnp.inf, h))
+    gap = (safe_norm(world.centers - world.centers[i][None]) - world.radii
+           - world.radii[i])
+    j = jnp.argmin(jnp.where((jnp.arange(h.shape[0]) == i) | (gap < D_ROBOT), jnp.inf, h))
     return i, j
 
 
 def closest_pair_opening(p, world: World, h):
     """(w_min at p between the two obstacles with the smallest h, whether p lies in that
     opening: the line meets both circles and p is between them); h (K,) true barriers."""
-    i, j = closest_pair(h)
+    i, j = closest_pair(h, world)
     c1, c2 = world.centers[i], world.centers[j]
     r1, r2 = world.radii[i], world.radii[j]
     (t1, s1), (t2, s2) = _chords(p, c1, r1, c2, r2)

@@ -231,7 +231,7 @@ def summarize(c: Carry, world: World, st: Static) -> dict:
     """Per-run metrics (DESIGN §5 keys) from the final carry; array-valued."""
     reached = (c.status & STATUS_REACHED) > 0
     h_all = barrier_terms(c.x, world)[0]
-    i, j = closest_pair(h_all)
+    i, j = closest_pair(h_all, world)
     at = jnp.where((c.status & STATUS_DEADLOCK) > 0, c.stuck, c.x)
     w_stuck = min_opening(at, world.centers[i], world.radii[i], world.centers[j], world.radii[j])
     w = jnp.where(reached, c.min_traversed, w_stuck)

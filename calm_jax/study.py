@@ -166,8 +166,8 @@ def run_study(cfg: C.Config, sc: C.StudyConf | None = None, *,
     runs = study_runs(sc)
     n_worlds = runs[-1].world + 1
     wc = base.world
-    window = window_size(wc.cell, max(sweep._half_width(c) for c in robot_cfgs.values()))
-    static = sweep._static(base, window)
+    window = window_size(wc.cell, max(sweep.half_width(c) for c in robot_cfgs.values()))
+    static = sweep.static_for(base, window)
     fn = batch_rollout(static)
     per_world = sc.seeds_per_world * len(sc.robots)
     chunk_worlds = min(sc.chunk_worlds, n_worlds)
@@ -207,7 +207,7 @@ def run_study(cfg: C.Config, sc: C.StudyConf | None = None, *,
                 n_global_pairs=sc.n_global_pairs, batch=sc.table_batch))
             t2 = time.perf_counter()
             t_tables += t2 - t1
-            params = [sweep._run_params(robot_cfgs[r.robot], r.noise_seed, slot[r.world])
+            params = [sweep.run_params(robot_cfgs[r.robot], r.noise_seed, slot[r.world])
                       for r in live]
             params += [params[-1]] * (chunk_runs - len(params))
             m, _ = fn(stacked, tables, sweep.stack_params(params))

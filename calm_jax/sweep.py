@@ -67,7 +67,8 @@ def compile_count() -> int:
     return TRACES["batch_rollout"]
 
 
-def _static(cfg: C.Config, window: int) -> Static:
+def static_for(cfg: C.Config, window: int) -> Static:
+    """The compile-time signature of a config's runs, given the envelope window size."""
     sim = cfg.sim
     return Static(
         n_steps=int(round(sim.horizon / sim.dt)), dt=float(sim.dt), top_k=int(sim.top_k),
@@ -97,7 +98,8 @@ def _pad_grid(tables, nx: int, ny: int):
     return dataclasses.replace(tables, slopes=np.pad(np.asarray(s), pad))
 
 
-def _run_params(cfg: C.Config, seed: int, world_index: int) -> RunParams:
+def run_params(cfg: C.Config, seed: int, world_index: int) -> RunParams:
+    """The array parameters of one run of a validated config (host-side numpy leaves)."""
     fdt = jnp.zeros(()).dtype  # float32, or float64 under jax_enable_x64
 
     def f32(v):
@@ -117,7 +119,7 @@ def _run_params(cfg: C.Config, seed: int, world_index: int) -> RunParams:
             eta_rel=f32(s.eta_rel), eta_up=f32(s.eta_up), h_rel=f32(s.h_rel), h_up=f32(s.h_up)))
 
 
-def _half_width(cfg: C.Config) -> float:
+def half_width(cfg: C.Config) -> float:
     """Largest half-width of the active-cell box: eps_max * eps_scale + 2 dt v_max."""
     pe = cfg.perception
     return (pe.confidence * pe.sigma_max * cfg.robot.eps_scale
@@ -226,11 +228,11 @@ def build_group(members: list[tuple[int, C.Config]]) -> Group:
         wi = wkeys.index(_world_key(cfg.world))
         for s in range(cfg.seed, cfg.seed + cfg.seeds):
             runs.append((j, s))
-            params.append(_run_params(cfg, s, wi))
-    window = window_size(cfg0.world.cell, max(_half_width(c) for _, c in members))
+            params.append(run_params(cfg, s, wi))
+    window = window_size(cfg0.world.cell, max(half_width(c) for _, c in members))
     return Group(worlds=stack_worlds([w for w, _ in built]),
                  tables=stack_tables([_pad_grid(t, nx, ny) for _, t in built]),
-                 params=params, static=_static(cfg0, window), runs=runs)
+                 params=params, static=static_for(cfg0, window), runs=runs)
 
 
 def stack_params(params: list[RunParams]) -> RunParams:
