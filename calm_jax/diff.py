@@ -52,6 +52,8 @@ def apply_theta(p: RunParams, theta: dict) -> RunParams:
 
 def batch_metrics(theta, worlds, tables, params: RunParams, st: Static) -> dict:
     """Per-run metrics (batched params) under theta; differentiable w.r.t. theta."""
+    st = dataclasses.replace(st, early_exit=False)  # reverse mode needs the fixed-length scan
+
     def one(p):
         return rollout(worlds, tables, apply_theta(p, theta), st)[0]
 

@@ -28,6 +28,8 @@ from calm_jax.planner import nominal_control, route_length, route_progress
 from calm_jax.world import World
 
 R0, R1, R2 = 0, 1, 2
+EXIT_BLOCK = 50
+"""Steps per block of the early-exit loop (a run stops at the first block end after done)."""
 ROBOTS = {"r0": R0, "r1": R1, "r2": R2}
 
 # status bits of a run (metrics "status")
@@ -66,6 +68,7 @@ class Static:
     deadlock_progress: float = 0.25
     goal_tolerance: float = 0.25
     record: bool = False
+    early_exit: bool = True  # stop once a run is done (a while loop: not reverse-differentiable)
 
 
 jax.tree_util.register_dataclass(
@@ -103,6 +106,16 @@ SOFT_MIN_TAU = 0.05
 def soft_min(h, tau=SOFT_MIN_TAU):
     """Smooth lower bound of min(h): -tau log sum exp(-h / tau) <= min(h); (K,) -> ()."""
     return -tau * jax.nn.logsumexp(-h / tau)
+
+
+def _soft_time_rate(s, world: World):
+    """Integrand of the time-to-goal surrogate: the remaining route fraction 1 - s / L."""
+    return 1.0 - s / route_length(world.route)
+
+
+def _soft_violation_rate(h):
+    """Integrand of the violation surrogate: relu(-softmin_k h_k)^2 of the true state."""
+    return jax.nn.relu(-soft_min(h)) ** 2
 
 
 def _int(flag):
@@ -161,7 +174,8 @@ def step(carry: Carry, key, world: World, tables: LipschitzTables, p: RunParams,
     u = out["u"]
     x_new = carry.x + st.dt * u
     finite = jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(out["u_nom"]))
-    alive = ~carry.done
+    in_horizon = t < st.n_steps  # steps past the horizon (early-exit blocks) are inert
+    alive = ~carry.done & in_horizon
     x_new = jnp.where(alive & finite, x_new, carry.x)
 
     s_hat = route_progress(out["x_hat"], world.route)
@@ -204,8 +218,10 @@ def step(carry: Carry, key, world: World, tables: LipschitzTables, p: RunParams,
                                 carry.min_traversed),
         t_goal=jnp.where(alive & reached, (t + 1) * st.dt, carry.t_goal),
         sum_margin=carry.sum_margin + jnp.where(alive, out["margin"], 0.0),
-        soft_time=carry.soft_time + st.dt * (1.0 - s_true / route_length(world.route)),
-        soft_violation=carry.soft_violation + st.dt * jax.nn.relu(-soft_min(h_all)) ** 2,
+        soft_time=carry.soft_time + jnp.where(in_horizon, _soft_time_rate(s_true, world), 0.0)
+        * st.dt,
+        soft_violation=carry.soft_violation
+        + jnp.where(in_horizon, _soft_violation_rate(h_all), 0.0) * st.dt,
     )
     if not st.record:
         return new, None
@@ -221,10 +237,23 @@ def rollout(worlds: World, tables: LipschitzTables, p: RunParams, st: Static):
     key = jax.random.fold_in(jax.random.key(0), p.seed)
     # checkpointed step: reverse mode keeps only the carry per step (no cost without AD)
     body = jax.checkpoint(lambda c: step(c, key, world, tables, p, st))
-    carry, recs = jax.lax.scan(
-        lambda c, _: body(c), init_carry(world, p), None,
-        length=st.n_steps)
-    return summarize(carry, world, st), recs
+    init = init_carry(world, p)
+    if st.record or not st.early_exit:
+        carry, recs = jax.lax.scan(lambda c, _: body(c), init, None, length=st.n_steps)
+        return summarize(carry, world, st), recs
+
+    def block(c):
+        return jax.lax.scan(lambda c, _: (body(c)[0], None), c, None, length=EXIT_BLOCK)[0]
+
+    carry = jax.lax.while_loop(lambda c: (c.t < st.n_steps) & ~c.done, block, init)
+    # A done run's state is frozen: its remaining steps add the same surrogate increments.
+    left = jnp.maximum(st.n_steps - carry.t, 0) * st.dt
+    h = barrier_terms(carry.x, world)[0]
+    carry = carry._replace(
+        soft_time=carry.soft_time + left * _soft_time_rate(route_progress(carry.x, world.route),
+                                                           world),
+        soft_violation=carry.soft_violation + left * _soft_violation_rate(h))
+    return summarize(carry, world, st), None
 
 
 def summarize(c: Carry, world: World, st: Static) -> dict:

@@ -93,3 +93,25 @@ def test_gap_world_paper_result(gap_e1):
     c = {rb: np.mean([m[(rb, s)]["c_eff"] for s in range(3)]) for rb in ("r0", "r1", "r2")}
     assert c["r2"] < c["r1"] < c["r0"]
     assert 1 - c["r2"] / c["r0"] >= 0.5
+
+
+def test_early_exit_matches_the_full_horizon_scan():
+    """Stopping once every run is done changes no metric (a done run's state is frozen)."""
+    import dataclasses
+
+    from calm_jax.rollout import batch_rollout
+
+    cfgs = [_cfg(**{"robot.name": r, "seed": s, "sim.horizon": 24.0,
+                    "world.start": [17.0, 0.0]}) for r in ("r0", "r2") for s in (0, 1)]
+    g = sweep.build_group([(i, C.validate(c)) for i, c in enumerate(cfgs)])
+    params = sweep.stack_params(g.params)
+    fast, _ = batch_rollout(g.static)(g.worlds, g.tables, params)
+    full, _ = batch_rollout(dataclasses.replace(g.static, early_exit=False))(
+        g.worlds, g.tables, params)
+    assert np.asarray(fast["deadlocked"]).any() and np.asarray(fast["reached_goal"]).any()
+    for k in sweep.METRIC_KEYS + ("status", "soft_time", "soft_violation"):
+        a, b = np.asarray(fast[k]), np.asarray(full[k])
+        if k.startswith("soft_"):
+            assert np.allclose(a, b, rtol=1e-9), k
+        else:
+            assert np.array_equal(a, b, equal_nan=True), k
