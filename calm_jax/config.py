@@ -140,6 +140,14 @@ def to_config(cfg: Any) -> Config:
 
 
 def _check(problems, cond, name, value, why):
+    """Append "name = value: why" to problems unless cond holds. cond may be a callable: it is
+    evaluated here and counts as false when it raises (a str where a number belongs, inf
+    where an int belongs, ...), so a hostile value gives a problem, never a traceback."""
+    if callable(cond):
+        try:
+            cond = bool(cond())
+        except Exception:
+            cond = False
     if not cond:
         problems.append(f"{name} = {value!r}: {why}")
 
@@ -147,53 +155,178 @@ def _check(problems, cond, name, value, why):
 def validate(cfg: Config) -> Config:
     """Check every field's range and the world geometry; raise ConfigError listing all problems.
 
-    Runs on the host before any compilation.
+    Runs on the host before any compilation. Every number must be a finite real (NaN fails
+    every check) within sane bounds that keep the compiled program's size reasonable (at most
+    10^6 steps, 4096 pairs per cell, 16 levels, 10^7 seeds, Lipschitz tables of at most 2^28
+    values, an active-cell window inside the grid and at most 64 cells wide).
     """
+    from calm_jax.lipschitz import grid_shape, window_size
     from calm_jax.world import WORLD_BUILDERS, build_world, geometry_problems
+
+    def safe(pred):  # a predicate that is false where it raises (huge ints, odd types)
+        def f(*args, **kw):
+            try:
+                return bool(pred(*args, **kw))
+            except Exception:
+                return False
+        return f
+
+    @safe
+    def real(v):  # a real number: not a bool, str, list, None
+        return (isinstance(v, (int, float, np.integer, np.floating))
+                and not isinstance(v, (bool, np.bool_)))
+
+    @safe
+    def num(v, lo, hi, *, lo_open=True, finite=True):  # real, not NaN, in (lo, hi] or [lo, hi]
+        return (real(v) and not math.isnan(v) and (math.isfinite(v) or not finite)
+                and (lo < v if lo_open else lo <= v) and v <= hi)
+
+    TINY = 1e-9  # positive floats: smaller ones underflow to 0 in the float32 rollout
+
+    def pos(v, hi):  # finite, in [TINY, hi]
+        return num(v, TINY, hi, lo_open=False)
+
+    @safe
+    def integer(v, lo, hi):  # an int (or an integral float) in [lo, hi]
+        return real(v) and lo <= v <= hi and float(v).is_integer()
+
+    @safe
+    def seq(v):  # a list of real numbers
+        return (isinstance(v, (list, tuple, np.ndarray)) and not isinstance(v, str)
+                and all(real(x) for x in v))
+
+    @safe
+    def point(v):  # None, or [x, y] finite
+        return v is None or (seq(v) and len(v) == 2 and all(math.isfinite(x) for x in v))
 
     p: list[str] = []
     w, r, pe, s, sim = cfg.world, cfg.robot, cfg.perception, cfg.supervisor, cfg.sim
-    _check(p, w.name in WORLD_BUILDERS, "world.name", w.name, f"one of {sorted(WORLD_BUILDERS)}")
-    _check(p, w.obstacle_radius > 0, "world.obstacle_radius", w.obstacle_radius, "must be > 0")
-    _check(p, w.spacing > 0, "world.spacing", w.spacing, "must be > 0")
-    _check(p, w.cell > 0, "world.cell", w.cell, "must be > 0")
-    _check(p, w.n_pairs >= 2, "world.n_pairs", w.n_pairs, "must be >= 2")
-    _check(p, r.name in ROBOT_NAMES, "robot.name", r.name, f"one of {list(ROBOT_NAMES)}")
-    for name in ("gamma", "gain", "eps_scale"):
+    # world
+    _check(p, lambda: isinstance(w.name, str) and w.name in WORLD_BUILDERS, "world.name",
+           w.name, f"one of {sorted(WORLD_BUILDERS)}")
+    _check(p, num(w.obstacle_radius, 1e-3, 100, lo_open=False), "world.obstacle_radius",
+           w.obstacle_radius, "must be finite and in [0.001, 100] m")
+    _check(p, num(w.spacing, 0, 1000), "world.spacing", w.spacing,
+           "must be finite and in (0, 1000] m")
+    _check(p, num(w.cell, 1e-3, 1e3, lo_open=False), "world.cell", w.cell,
+           "must be finite and in [0.001, 1000] m")
+    _check(p, integer(w.n_pairs, 2, 4096), "world.n_pairs", w.n_pairs,
+           "must be an integer in [2, 4096]")
+    _check(p, isinstance(w.certified, (bool, np.bool_)), "world.certified", w.certified,
+           "must be true or false")
+    _check(p, integer(w.table_seed, 0, 2**31 - 1), "world.table_seed", w.table_seed,
+           "must be an integer in [0, 2^31)")
+    for name in ("start", "goal"):
+        v = getattr(w, name)
+        _check(p, lambda v=v: point(v), f"world.{name}", v,
+               "must be null or two finite coordinates [x, y]")
+    # robot
+    _check(p, lambda: isinstance(r.name, str) and r.name in ROBOT_NAMES, "robot.name", r.name,
+           f"one of {list(ROBOT_NAMES)}")
+    for name, hi in (("gamma", 1e6), ("gain", 1e6), ("eps_scale", 1e3)):
         v = getattr(r, name)
-        _check(p, np.isfinite(v) and v > 0, f"robot.{name}", v, "must be finite and > 0")
-    _check(p, 0 < pe.sigma_min, "perception.sigma_min", pe.sigma_min, "must be > 0")
-    _check(p, pe.sigma_min <= pe.sigma_max, "perception.sigma_min", pe.sigma_min,
-           f"must be <= perception.sigma_max = {pe.sigma_max!r}")
-    _check(p, np.isfinite(pe.sigma_max), "perception.sigma_max", pe.sigma_max, "must be finite")
-    _check(p, pe.s_max > 0, "perception.s_max", pe.s_max, "must be > 0")
-    _check(p, pe.confidence > 0, "perception.confidence", pe.confidence, "must be > 0")
-    _check(p, pe.noise_trunc > 0, "perception.noise_trunc", pe.noise_trunc, "must be > 0")
-    betas, vs = list(s.betas), list(s.v_maxs)
-    _check(p, len(betas) >= 1 and len(betas) == len(vs), "supervisor.betas", betas,
-           f"needs >= 1 level and as many entries as supervisor.v_maxs ({len(vs)})")
-    _check(p, all(0 < b <= 100 for b in betas), "supervisor.betas", betas, "each in (0, 100]")
-    _check(p, all(a <= b for a, b in itertools.pairwise(betas)), "supervisor.betas", betas,
-           "must be non-decreasing")
-    _check(p, all(v > 0 and np.isfinite(v) for v in vs), "supervisor.v_maxs", vs,
-           "each finite and > 0")
-    _check(p, all(a <= b for a, b in itertools.pairwise(vs)), "supervisor.v_maxs", vs,
-           "must be non-decreasing")
-    _check(p, 1 <= s.T <= T_MAX, "supervisor.T", s.T, f"must be in [1, {T_MAX}] steps")
-    _check(p, 1 <= s.T_hold, "supervisor.T_hold", s.T_hold, "must be >= 1 step")
-    _check(p, s.eta_rel < s.eta_up, "supervisor.eta_rel", s.eta_rel,
-           f"must be < supervisor.eta_up = {s.eta_up!r}")
-    _check(p, s.h_rel < s.h_up, "supervisor.h_rel", s.h_rel,
-           f"must be < supervisor.h_up = {s.h_up!r}")
-    _check(p, sim.dt > 0, "sim.dt", sim.dt, "must be > 0")
-    _check(p, sim.horizon >= sim.dt, "sim.horizon", sim.horizon, "must be >= sim.dt")
-    _check(p, sim.top_k >= 1, "sim.top_k", sim.top_k, "must be >= 1")
-    _check(p, sim.deadlock_time > 0, "sim.deadlock_time", sim.deadlock_time, "must be > 0")
-    _check(p, sim.goal_tolerance > 0, "sim.goal_tolerance", sim.goal_tolerance, "must be > 0")
-    _check(p, cfg.seeds >= 1, "seeds", cfg.seeds, "must be >= 1")
-    _check(p, 0 <= cfg.seed < 2**31 - cfg.seeds, "seed", cfg.seed, "must be in [0, 2^31)")
-    if not p:
-        p += geometry_problems(build_world(w))
+        _check(p, pos(v, hi), f"robot.{name}", v, f"must be finite and in [{TINY:g}, {hi:g}]")
+    # perception
+    _check(p, pos(pe.sigma_min, 10), "perception.sigma_min", pe.sigma_min,
+           f"must be finite and in [{TINY:g}, 10] m")
+    _check(p, pos(pe.sigma_max, 10), "perception.sigma_max", pe.sigma_max,
+           f"must be finite and in [{TINY:g}, 10] m")
+    if real(pe.sigma_min) and real(pe.sigma_max):
+        _check(p, pe.sigma_min <= pe.sigma_max, "perception.sigma_min", pe.sigma_min,
+               f"must be <= perception.sigma_max = {pe.sigma_max!r}")
+    _check(p, pos(pe.s_max, 1e4), "perception.s_max", pe.s_max,
+           f"must be finite and in [{TINY:g}, 1e4] m")
+    _check(p, pos(pe.confidence, 100), "perception.confidence", pe.confidence,
+           f"must be finite and in [{TINY:g}, 100]")
+    _check(p, num(pe.noise_trunc, TINY, math.inf, lo_open=False, finite=False),
+           "perception.noise_trunc", pe.noise_trunc, f">= {TINY:g} (inf: no truncation)")
+    # supervisor
+    betas_ok, vs_ok = seq(s.betas), seq(s.v_maxs)
+    _check(p, betas_ok, "supervisor.betas", s.betas, "must be a list of numbers")
+    _check(p, vs_ok, "supervisor.v_maxs", s.v_maxs, "must be a list of numbers")
+    if betas_ok and vs_ok:
+        betas, vs = list(s.betas), list(s.v_maxs)
+        _check(p, 1 <= len(betas) <= 16, "supervisor.betas", betas, "needs 1 to 16 levels")
+        _check(p, len(betas) == len(vs), "supervisor.betas", betas,
+               f"{len(betas)} levels, but supervisor.v_maxs = {vs!r} has {len(vs)} entries "
+               "(one speed per level)")
+        _check(p, all(num(b, 0, 100) for b in betas), "supervisor.betas", betas,
+               "each in (0, 100]")
+        _check(p, all(a <= b for a, b in itertools.pairwise(betas)), "supervisor.betas", betas,
+               "must be non-decreasing")
+        _check(p, all(pos(v, 100) for v in vs), "supervisor.v_maxs", vs,
+               f"each finite and in [{TINY:g}, 100] m/s")
+        _check(p, all(a <= b for a, b in itertools.pairwise(vs)), "supervisor.v_maxs", vs,
+               "must be non-decreasing")
+    _check(p, integer(s.T, 1, T_MAX), "supervisor.T", s.T, f"must be in [1, {T_MAX}] steps")
+    _check(p, integer(s.T_hold, 1, 10**6), "supervisor.T_hold", s.T_hold,
+           "must be in [1, 10^6] steps")
+    for name in ("eta_rel", "eta_up", "h_rel", "h_up"):
+        v = getattr(s, name)
+        _check(p, num(v, -1e3, 1e3, lo_open=False), f"supervisor.{name}", v,
+               "must be finite and in [-1e3, 1e3] m")
+    if real(s.eta_rel) and real(s.eta_up):
+        _check(p, s.eta_rel < s.eta_up, "supervisor.eta_rel", s.eta_rel,
+               f"must be < supervisor.eta_up = {s.eta_up!r}")
+    if real(s.h_rel) and real(s.h_up):
+        _check(p, s.h_rel < s.h_up, "supervisor.h_rel", s.h_rel,
+               f"must be < supervisor.h_up = {s.h_up!r}")
+    # sim
+    dt_ok = num(sim.dt, 0, 1)
+    _check(p, dt_ok, "sim.dt", sim.dt, "must be finite and in (0, 1] s")
+    if dt_ok:
+        _check(p, num(sim.horizon, 0, math.inf) and sim.dt <= sim.horizon, "sim.horizon",
+               sim.horizon, f"must be finite and >= sim.dt = {sim.dt!r}")
+        _check(p, lambda: not num(sim.horizon, 0, math.inf)
+               or round(sim.horizon / sim.dt) <= 10**6, "sim.horizon", sim.horizon,
+               f"at most 10^6 steps of sim.dt = {sim.dt!r}")
+        _check(p, lambda: num(sim.deadlock_time, 0, math.inf)
+               and 1 <= round(sim.deadlock_time / sim.dt) <= 10**6, "sim.deadlock_time",
+               sim.deadlock_time, f"must be finite and 1 to 10^6 steps of sim.dt = {sim.dt!r}")
+    _check(p, integer(sim.top_k, 1, 4096), "sim.top_k", sim.top_k,
+           "must be an integer in [1, 4096]")
+    _check(p, num(sim.deadlock_progress, 0, 1e3, lo_open=False), "sim.deadlock_progress",
+           sim.deadlock_progress, "must be finite and in [0, 1e3] m")
+    _check(p, num(sim.goal_tolerance, 0, 1e3), "sim.goal_tolerance", sim.goal_tolerance,
+           "must be finite and in (0, 1e3] m")
+    _check(p, isinstance(sim.record, (bool, np.bool_)), "sim.record", sim.record,
+           "must be true or false")
+    # seeds
+    _check(p, integer(cfg.seeds, 1, 10**7), "seeds", cfg.seeds,
+           "must be an integer in [1, 10^7]")
+    _check(p, integer(cfg.seed, 0, 2**31 - 1)
+           and (not integer(cfg.seeds, 1, 10**7) or cfg.seed + cfg.seeds <= 2**31 - 1),
+           "seed", cfg.seed, "must be an integer in [0, 2^31 - seeds)")
+    if p:
+        raise ConfigError(p)
+    # geometry and the sizes it implies
+    try:
+        world = build_world(w)
+    except ValueError as e:  # e.g. a random world without a valid layout for this seed
+        raise ConfigError([f"world.name = {w.name!r}: cannot build this world ({e})"]) from None
+    with np.errstate(over="ignore", invalid="ignore"):  # coordinates near 1e308
+        p += geometry_problems(world)
+    start, goal = np.asarray(world.start).tolist(), np.asarray(world.goal).tolist()
+    _check(p, math.dist(start, goal) > sim.goal_tolerance, "world.goal", goal,
+           f"within sim.goal_tolerance = {sim.goal_tolerance!r} m of world.start = {start}")
+    nx, ny = grid_shape(world, w.cell)
+    size = nx * ny * world.n_obstacles * 3 * w.n_pairs
+    _check(p, size <= 2**28, "world.cell", w.cell,
+           f"the Lipschitz tables would hold {size:.3g} values ({nx} x {ny} cells x "
+           f"{world.n_obstacles} obstacles x 3 x world.n_pairs = {w.n_pairs}), more than "
+           "2^28: use a larger world.cell or fewer world.n_pairs")
+    half = pe.confidence * pe.sigma_max * r.eps_scale + 2 * sim.dt * max(s.v_maxs)
+    win = window_size(w.cell, half)
+    why = (f"the active-cell window would be {win} x {win} cells (half-width perception."
+           f"confidence * sigma_max * robot.eps_scale + 2 sim.dt max(supervisor.v_maxs) = "
+           f"{half:.3g} m)")
+    _check(p, win <= min(nx, ny), "world.cell", w.cell,
+           f"{why}, larger than the {nx} x {ny}-cell grid (the box x_hat +/- half-width "
+           "must fit the workspace with a cell to spare): use a smaller world.cell, "
+           "perception.sigma_max or robot.eps_scale")
+    _check(p, win > min(nx, ny) or win <= 64, "world.cell", w.cell,
+           f"{why}, more than 64 cells: use a larger world.cell or a smaller "
+           "perception.sigma_max or robot.eps_scale")
     if p:
         raise ConfigError(p)
     return cfg

@@ -72,17 +72,49 @@ def make_world(
     n_beacons: int | None = None,
     n_route: int | None = None,
 ) -> World:
-    """Build a :class:`World` from plain lists, padding to the given counts (host-side)."""
-    centers = np.asarray(centers, dtype=float).reshape(-1, 2)
-    radii = np.asarray(radii, dtype=float).reshape(-1)
-    beacons = np.asarray(beacons, dtype=float).reshape(-1, 2)
-    route = np.asarray(route, dtype=float).reshape(-1, 2)
+    """Build a :class:`World` from plain lists, padding to the given counts (host-side).
+
+    centers (K, 2), radii (K,), beacons (B, 2) (K, B may be 0: pass []), lo, hi, start, goal
+    (2,), route (P, 2) with P >= 2; every value finite and lo < hi. Raises ValueError naming
+    the field ("world.<name>: ...") otherwise. Obstacle radii may still be <= 0 here: that is
+    a geometry problem (:func:`geometry_problems`).
+    """
+    def array(name, value, shape):  # float array of shape (n, 2), (n,) or (2,), all finite
+        try:
+            a = np.asarray(value, dtype=float)
+        except (TypeError, ValueError, OverflowError) as e:
+            raise ValueError(f"world.{name}: not an array of numbers ({e})") from None
+        if shape == "n2":
+            a = a.reshape(0, 2) if a.size == 0 else a
+            ok, want = a.ndim == 2 and a.shape[1] == 2, "(n, 2)"
+        elif shape == "n":
+            a = a.reshape(0) if a.size == 0 else a
+            ok, want = a.ndim == 1, "(n,)"
+        else:
+            ok, want = a.shape == (2,), "(2,)"
+        if not ok:
+            raise ValueError(f"world.{name}: shape {a.shape} is not {want}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"world.{name} = {a.tolist()}: every value must be finite")
+        return a
+
+    centers = array("centers", centers, "n2")
+    radii = array("radii", radii, "n")
+    beacons = array("beacons", beacons, "n2")
+    route = array("route", route, "n2")
+    lo, hi = array("lo", lo, "2"), array("hi", hi, "2")
+    start, goal = array("start", start, "2"), array("goal", goal, "2")
+    if not np.all(lo < hi):
+        raise ValueError(f"world.hi = {hi.tolist()}: must exceed world.lo = {lo.tolist()} in "
+                         "both coordinates")
     k, b, p = len(centers), len(beacons), len(route)
     n_obstacles = k if n_obstacles is None else n_obstacles
     n_beacons = b if n_beacons is None else n_beacons
     n_route = p if n_route is None else n_route
     for name, have, want in (("obstacles", k, n_obstacles), ("beacons", b, n_beacons),
                              ("route", p, n_route)):
+        if isinstance(want, bool) or not isinstance(want, (int, np.integer)):
+            raise ValueError(f"world.{name}: the padded size {want!r} is not an integer")
         if have > want:
             raise ValueError(f"world.{name}: {have} entries do not fit the padded size {want}")
     if len(radii) != k:
