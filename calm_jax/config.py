@@ -196,8 +196,8 @@ def validate(cfg: Config) -> Config:
                 and all(real(x) for x in v))
 
     @safe
-    def point(v):  # None, or [x, y] finite
-        return v is None or (seq(v) and len(v) == 2 and all(math.isfinite(x) for x in v))
+    def point(v):  # None, or [x, y] finite, |x|, |y| <= 1e6
+        return v is None or (seq(v) and len(v) == 2 and all(abs(x) <= 1e6 for x in v))
 
     p: list[str] = []
     w, r, pe, s, sim = cfg.world, cfg.robot, cfg.perception, cfg.supervisor, cfg.sim
@@ -219,7 +219,7 @@ def validate(cfg: Config) -> Config:
     for name in ("start", "goal"):
         v = getattr(w, name)
         _check(p, lambda v=v: point(v), f"world.{name}", v,
-               "must be null or two finite coordinates [x, y]")
+               "must be null or two finite coordinates [x, y], each in [-1e6, 1e6] m")
     # robot
     _check(p, lambda: isinstance(r.name, str) and r.name in ROBOT_NAMES, "robot.name", r.name,
            f"one of {list(ROBOT_NAMES)}")
@@ -287,8 +287,8 @@ def validate(cfg: Config) -> Config:
            "must be an integer in [1, 4096]")
     _check(p, num(sim.deadlock_progress, 0, 1e3, lo_open=False), "sim.deadlock_progress",
            sim.deadlock_progress, "must be finite and in [0, 1e3] m")
-    _check(p, num(sim.goal_tolerance, 0, 1e3), "sim.goal_tolerance", sim.goal_tolerance,
-           "must be finite and in (0, 1e3] m")
+    _check(p, pos(sim.goal_tolerance, 1e3), "sim.goal_tolerance", sim.goal_tolerance,
+           f"must be finite and in [{TINY:g}, 1e3] m")
     _check(p, isinstance(sim.record, (bool, np.bool_)), "sim.record", sim.record,
            "must be true or false")
     # seeds
