@@ -126,13 +126,24 @@ def _pick(tree, i):
     return jax.tree.map(lambda a: a[i], tree)
 
 
+def params_finite(p: RunParams) -> jax.Array:
+    """Whether every float leaf of the run's parameters is finite (noise_trunc may be inf)."""
+    leaves = [x for path, x in jax.tree_util.tree_leaves_with_path(p)
+              if jnp.issubdtype(x.dtype, jnp.floating)
+              and not jax.tree_util.keystr(path).endswith("noise_trunc")]
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
 def init_carry(world: World, p: RunParams) -> Carry:
+    """Initial state; a run with non-finite parameters starts done, flagged nonfinite."""
     dt = world.start.dtype
     z = jnp.zeros((), dt)
     i0 = jnp.zeros((), jnp.int32)
+    ok = params_finite(p) & ~jnp.isnan(p.perception.noise_trunc)
     return Carry(
-        t=i0, x=world.start, sup=sup.init_state(p.supervisor, dt), done=jnp.zeros((), bool),
-        status=i0, s_best=z, t_best=i0, stuck=world.start, n_steps=i0,
+        t=i0, x=world.start, sup=sup.init_state(p.supervisor, dt), done=~ok,
+        status=jnp.where(ok, 0, STATUS_NONFINITE).astype(jnp.int32), s_best=z, t_best=i0,
+        stuck=world.start, n_steps=i0,
         min_true_h=jnp.asarray(jnp.inf, dt), n_active=i0, sum_intervention=z, n_infeasible=i0,
         n_p1=i0, n_switches=i0, sum_beta=z, min_traversed=jnp.asarray(jnp.inf, dt), t_goal=z,
         sum_margin=z, soft_time=z, soft_violation=z)
@@ -164,6 +175,8 @@ def control(key, x, level, world: World, tables: LipschitzTables, p: RunParams, 
     return dict(x_hat=x_hat, sigma_true=sigma_true, sigma_star=e_hat / perc.confidence,
                 eps=eps, beta=beta, v_max=v_max, level=level, u=res.u, u_nom=u_nom,
                 feasible=res.feasible, active=res.active, h_hat=h_hat, margin=margin,
+                rows_finite=jnp.all(jnp.isfinite(G)) & jnp.all(jnp.isfinite(c))
+                & jnp.all(jnp.isfinite(b)),
                 env=L, covered=covered | ~is_r2)
 
 
@@ -173,7 +186,8 @@ def step(carry: Carry, key, world: World, tables: LipschitzTables, p: RunParams,
     out = control(jax.random.fold_in(key, t), carry.x, carry.sup.level, world, tables, p, st)
     u = out["u"]
     x_new = carry.x + st.dt * u
-    finite = jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(out["u_nom"]))
+    finite = (jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(out["u_nom"]))
+              & out["rows_finite"])
     in_horizon = t < st.n_steps  # steps past the horizon (early-exit blocks) are inert
     alive = ~carry.done & in_horizon
     x_new = jnp.where(alive & finite, x_new, carry.x)

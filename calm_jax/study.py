@@ -32,7 +32,6 @@ import functools
 import io
 import itertools
 import math
-import resource
 import sys
 import time
 from collections.abc import Callable
@@ -44,6 +43,7 @@ import numpy as np
 
 from calm_jax import config as C
 from calm_jax import sweep
+from calm_jax.bench import peak_rss_mib
 from calm_jax.lipschitz import LipschitzTables, build_tables, window_size
 from calm_jax.results import write_atomic, write_json
 from calm_jax.rollout import batch_rollout
@@ -125,13 +125,14 @@ def _check_study(cfg: C.Config, sc: C.StudyConf) -> None:
     p = []
     for name, lo in (("n", 1), ("seeds_per_world", 1), ("chunk_worlds", 1), ("table_batch", 1),
                      ("n_global_pairs", 1), ("n_obstacles", 2)):
-        if getattr(sc, name) < lo:
-            p.append(f"study.{name} = {getattr(sc, name)!r}: must be >= {lo}")
+        v = getattr(sc, name)
+        if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+            p.append(f"study.{name} = {v!r}: must be an integer >= {lo}")
     bad = [r for r in sc.robots if r not in C.ROBOT_NAMES]
     if not sc.robots or bad:
         p.append(f"study.robots = {list(sc.robots)!r}: a non-empty list of {list(C.ROBOT_NAMES)}")
-    if sc.min_opening <= 0:
-        p.append(f"study.min_opening = {sc.min_opening!r}: must be > 0")
+    if not (math.isfinite(sc.min_opening) and sc.min_opening > 0):
+        p.append(f"study.min_opening = {sc.min_opening!r}: must be finite and > 0")
     if p:
         raise C.ConfigError(p)
 
@@ -140,11 +141,6 @@ def _fmt_s(s: float) -> str:
     s = max(0, int(round(s)))
     return f"{s // 3600}h{s % 3600 // 60:02d}m{s % 60:02d}s" if s >= 3600 else \
         f"{s // 60}m{s % 60:02d}s"
-
-
-def peak_rss_mib() -> float:
-    """Peak resident memory of this process so far [MiB] (Linux ru_maxrss is in KiB)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def run_study(cfg: C.Config, sc: C.StudyConf | None = None, *,

@@ -229,7 +229,8 @@ def build_group(members: list[tuple[int, C.Config]]) -> Group:
         for s in range(cfg.seed, cfg.seed + cfg.seeds):
             runs.append((j, s))
             params.append(run_params(cfg, s, wi))
-    window = window_size(cfg0.world.cell, max(half_width(c) for _, c in members))
+    # the window never exceeds the grid (validate() rejects configs whose box would not fit)
+    window = min(window_size(cfg0.world.cell, max(half_width(c) for _, c in members)), nx, ny)
     return Group(worlds=stack_worlds([w for w, _ in built]),
                  tables=stack_tables([_pad_grid(t, nx, ny) for _, t in built]),
                  params=params, static=static_for(cfg0, window), runs=runs)
@@ -248,7 +249,8 @@ def _run_group(members, results, say, gi, n_groups):
     worlds, tables, params, st, runs = g.worlds, g.tables, g.params, g.static, g.runs
     fn = batch_rollout(st)
     n = len(params)
-    chunk = min(n, MAX_CHUNK)
+    # batch sizes are padded to a power of two, so sweeps of similar size share a compilation
+    chunk = min(1 << (n - 1).bit_length(), MAX_CHUNK)
     metrics, records = [], []
     for lo in range(0, n, chunk):
         part = params[lo:lo + chunk]

@@ -276,7 +276,6 @@ def _poison(params, leaf, value, run=1):
 
 POISONS = [(".gamma", NAN), (".gamma", INF), (".eps_scale", NAN), (".gain", INF),
            (".perception.sigma_max", NAN), (".supervisor.h_up", NAN)]
-NOT_FLAGGED = {(".gamma", NAN), (".gamma", INF), (".eps_scale", NAN), (".supervisor.h_up", NAN)}
 
 
 @pytest.mark.parametrize("leaf, value", POISONS)
@@ -289,12 +288,7 @@ def test_poisoned_run_leaves_its_batch_bit_identical(batch, leaf, value):
         assert np.array_equal(a[[0, 2]], b[[0, 2]], equal_nan=True), k
 
 
-@pytest.mark.parametrize("leaf, value", [
-    pytest.param(*lv, marks=pytest.mark.xfail(
-        strict=True, reason="not flagged nonfinite by the rollout: NaN/inf gamma or eps_scale "
-        "make every filter step infeasible (status infeasible_steps, state stays finite); "
-        "NaN h_up flags nothing (NaN comparisons are false)")) if lv in NOT_FLAGGED else lv
-    for lv in POISONS])
+@pytest.mark.parametrize("leaf, value", POISONS)
 def test_poisoned_run_is_flagged_nonfinite(batch, leaf, value):
     g, params, fn, _ = batch
     m, _ = fn(g.worlds, g.tables, _poison(params, leaf, value))
