@@ -237,8 +237,23 @@ def build_group(members: list[tuple[int, C.Config]]) -> Group:
 
 
 def stack_params(params: list[RunParams]) -> RunParams:
-    """Stack per-run parameters along a leading batch axis."""
-    return jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs)), *params)
+    """Stack per-run parameters along a leading batch axis; with several local devices the
+    batch axis is sharded across them (see :func:`shard_runs`)."""
+    return shard_runs(jax.tree.map(lambda *xs: np.stack(xs), *params))
+
+
+def shard_runs(tree):
+    """Place a batched pytree on the local devices: its leading (run) axis split across a 1-D
+    ``Mesh`` when there are several devices and it divides evenly, else on the default device.
+    Worlds and tables stay replicated; jit then runs each device's runs where they live."""
+    devices = jax.local_devices()
+    n = jax.tree.leaves(tree)[0].shape[0]
+    if len(devices) == 1 or n % len(devices):
+        return jax.tree.map(jnp.asarray, tree)
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    sharding = NamedSharding(Mesh(np.asarray(devices), ("runs",)), PartitionSpec("runs"))
+    return jax.device_put(tree, sharding)
 
 
 def _run_group(members, results, say, gi, n_groups):

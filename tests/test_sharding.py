@@ -1,0 +1,30 @@
+"""The batch axis sharded across several (host) devices gives the unsharded results."""
+
+import json
+import os
+import subprocess
+import sys
+
+SCRIPT = """
+import json, jax
+jax.config.update("jax_enable_x64", True)
+from calm_jax import config as C, sweep
+cfgs = [C.replace(C.Config(), **{"robot.name": r, "seed": s, "sim.horizon": 1.0})
+        for r in ("r0", "r1", "r2") for s in range(4)]
+res = sweep.run_configs(cfgs)
+print(json.dumps({"devices": jax.local_device_count(), "metrics": [r.metrics for r in res]}))
+"""
+
+
+def _run(devices):
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+               CALM_JAX_CACHE="off", JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True,
+                         text=True, timeout=300, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_four_host_devices_match_one():
+    one, four = _run(1), _run(4)
+    assert one["devices"] == 1 and four["devices"] == 4
+    assert four["metrics"] == one["metrics"]
