@@ -16,18 +16,25 @@ so only ``theta`` is left to choose. The four box faces are rows too (``-s e_i .
 2. the direction of ``u_nom``;
 3. every pairwise vertex: both rows active gives ``(c_i G_j - c_j G_i) . e = c_i b_j - c_j b_i``,
    i.e. ``a . e = d``, two closed-form solutions;
-4. the projection of ``u_nom`` on each line ``G_k . u = c_k`` (exact single-active optimum for
-   ``b_k = 0`` and for box faces);
+4. the projection of ``u_nom`` on each row alone (the single-active optimum), exact for every
+   row: ``u(mu) = shrink(u_nom + mu G_k, mu b_k)`` with the multiplier ``mu`` the root of a
+   monotone scalar equation (Newton; one step for half-planes and box faces);
 5. ``refine_rounds`` rounds of ``n_refine`` directions in a shrinking window around the best,
-   then ``newton_steps`` safeguarded Newton steps on the 1-D cost ``f(theta)`` (the smooth
-   single-active cone optimum for ``b_k > 0``);
+   then ``newton_steps`` safeguarded Newton steps on the 1-D cost ``f(theta)`` (a safety net
+   for rounding, float32 and unconverged projections);
 6. ``u = 0``.
 
-For ``b = 0`` the set contains the exact QP optimum (at most two constraints are active in 2-D).
-For ``b >= 0`` the feasible set is convex, so ``f(theta)`` has no spurious local minimum on the
-(connected) arc of feasible directions and the bracketing refinement converges to the optimum.
-Every candidate is checked by direct evaluation of its slacks, so the selected ``u`` never violates
-a constraint beyond a rounding-level tolerance whatever the refinement does.
+In 2-D at most two constraints are active at the optimum, so for ``b >= 0`` (convex rows) the
+candidates 2-4 and 6 contain the exact optimum; for ``b = 0`` they are closed forms. ``f(theta)``
+has no spurious local minimum on the (connected) arc of feasible directions, so the bracketing
+refinement also converges to the optimum on its own. Every candidate is checked by direct
+evaluation of its slacks, so the selected ``u`` never violates a constraint beyond a
+rounding-level tolerance whatever the search does.
+
+Derivatives (``jax.grad`` through the result) are those of the winning closed form (vertex,
+projection, nominal) or, at a smooth stationary point of ``f``, the implicit-function derivative
+``-d f' / f''``; the search itself runs under ``stop_gradient``. At an infeasible problem the
+least-violating input has no meaningful derivative (it is finite).
 """
 
 from __future__ import annotations
@@ -47,6 +54,8 @@ REFINE_ROUNDS = 5
 """Refinement rounds; each shrinks the window by ``2 / (N_REFINE - 1)``."""
 NEWTON_STEPS = 2
 """Safeguarded Newton steps on ``f(theta)`` after the refinement."""
+PROJECTION_STEPS = 16
+"""Newton steps for the multiplier of each single-row projection of ``u_nom``."""
 NORM_BOUNDS = ("exact", "conservative")
 
 _SQRT2 = math.sqrt(2.0)
@@ -235,10 +244,16 @@ def _concat(a, b):
     return jax.tree.map(lambda x, y: jnp.concatenate([x, y]), a, b)
 
 
-def _merge(best, new, rtol):
-    """Best of the ``(1,)`` incumbent and the ``(M,)`` new candidates, as a ``(1,)`` candidate."""
+def _merge(best, new, rtol, scale):
+    """Best of the ``(1,)`` incumbent and the ``(M,)`` new candidates, as a ``(1,)`` candidate.
+
+    The incumbent wins ties up to the rounding error of the costs (``scale = ||u_nom||``), so a
+    closed-form optimum is never displaced by a search direction that is merely as good.
+    """
+    eps = jnp.finfo(best.cost.dtype).eps
+    rounding = 16.0 * eps * (best.rho + scale) ** 2
     both = _concat(best, new)
-    return _take(both, _best_index(both, rtol))
+    return _take(both, _best_index(_concat(best._replace(cost=best.cost - rounding), new), rtol))
 
 
 def _vertex_directions(rows):
@@ -258,12 +273,56 @@ def _vertex_directions(rows):
     return jnp.concatenate([phi + half, phi - half])
 
 
-def _projection_directions(rows, u_nom):
-    """Direction of the projection of ``u_nom`` on each line ``G_k . u = c_k``: ``(K,)``."""
+def _shrink_path(mu, rows, u_nom):
+    """Single-row Lagrangian minimiser ``u(mu) = max(|w| - mu b, 0) w / |w|``, ``w = u_nom + mu G``.
+
+    It minimises ``||u - u_nom||^2 / 2 - mu (G . u - b ||u||)`` for each row; ``mu (K,)``.
+    Returns ``w (K, 2)`` and ``phi = G . u(mu) - b ||u(mu)|| - c``, ``phi' = d phi / d mu``
+    (``(K,)``; ``phi`` is non-decreasing in ``mu``).
+    """
+    w = u_nom[None, :] + mu[:, None] * rows.G
+    norm_w = _safe_norm2(w[:, 0], w[:, 1])
+    safe_w = jnp.where(norm_w > 0, norm_w, 1.0)
+    along = jnp.sum(rows.G * w, axis=-1) / safe_w  # G . w / |w|
+    radius = jnp.maximum(norm_w - mu * rows.b, 0.0)  # ||u(mu)||
+    phi = radius * (along - rows.b) - rows.c
     gg = jnp.sum(rows.G * rows.G, axis=-1)
-    t = (rows.c - rows.G @ u_nom) / jnp.where(gg > 0, gg, 1.0)
-    p = u_nom[None, :] + t[:, None] * rows.G
-    return _safe_atan2(p[:, 1], p[:, 0])
+    # Where u(mu) = 0 (|w| <= mu b) phi is flat; the right-limit slope is used there instead,
+    # so Newton keeps moving out of the flat stretch.
+    dphi = (along - rows.b) ** 2 + radius * (gg - along * along) / safe_w
+    return w, phi, dphi
+
+
+def _projection_directions(rows, u_nom, n_iter):
+    """Direction of the projection of ``u_nom`` on each row's boundary alone: ``(K,)``.
+
+    The projection on ``{G . u - b ||u|| >= c}`` is ``u(mu)`` of :func:`_shrink_path` at the
+    root ``mu >= 0`` of the monotone ``phi`` (``mu = 0`` if ``u_nom`` satisfies the row), found
+    by ``n_iter`` Newton steps from 0 (exact after one step for ``b = 0`` and box faces). The
+    iterations carry no derivative; a last Newton step gives the implicit-function one.
+    """
+
+    fixed_rows, fixed_u = jax.lax.stop_gradient((rows, u_nom))
+
+    def newton(mu, _):
+        _, phi, dphi = _shrink_path(mu, fixed_rows, fixed_u)
+        ok = dphi > 0
+        return jnp.maximum(mu - jnp.where(ok, phi / jnp.where(ok, dphi, 1.0), 0.0), 0.0), None
+
+    # For c > 0 the root lies beyond the stretch where u(mu) = 0, i.e. beyond the larger root of
+    # |u_nom + mu G|^2 = mu^2 b^2: start there.
+    quad_a = jnp.sum(fixed_rows.G * fixed_rows.G, axis=-1) - fixed_rows.b**2
+    quad_b = fixed_rows.G @ fixed_u
+    disc = quad_b**2 - quad_a * (fixed_u @ fixed_u)
+    beyond = (fixed_rows.c > 0) & (quad_a > 0) & (disc > 0)
+    exit_mu = (_safe_sqrt(disc) - quad_b) / jnp.where(beyond, quad_a, 1.0)
+    mu0 = jnp.where(beyond, jnp.maximum(exit_mu, 0.0), 0.0)
+    mu, _ = jax.lax.scan(newton, mu0, None, length=n_iter)
+    _, phi, dphi = _shrink_path(mu, rows, u_nom)
+    ok = (mu > 0) & (dphi > 0)
+    mu = mu - jnp.where(ok, phi / jnp.where(ok, dphi, 1.0), 0.0)
+    w, _, _ = _shrink_path(mu, rows, u_nom)
+    return _safe_atan2(w[:, 1], w[:, 0])
 
 
 def _newton_direction(theta, slope, curvature, max_step):
@@ -274,7 +333,9 @@ def _newton_direction(theta, slope, curvature, max_step):
     return theta + jnp.clip(jnp.where(ok, newton, down), -max_step, max_step)
 
 
-def _check_static(top_k, norm_bound, n_ring, n_refine, refine_rounds, newton_steps):
+def _check_static(
+    top_k, norm_bound, n_ring, n_refine, refine_rounds, newton_steps, projection_steps
+):
     if norm_bound not in NORM_BOUNDS:
         raise ValueError(f"norm_bound must be one of {NORM_BOUNDS}, got {norm_bound!r}")
     if top_k is not None and (isinstance(top_k, bool) or not isinstance(top_k, int) or top_k < 1):
@@ -284,6 +345,7 @@ def _check_static(top_k, norm_bound, n_ring, n_refine, refine_rounds, newton_ste
         ("n_refine", n_refine, 3),
         ("refine_rounds", refine_rounds, 0),
         ("newton_steps", newton_steps, 0),
+        ("projection_steps", projection_steps, 1),
     ):
         if isinstance(value, bool) or not isinstance(value, int) or value < least:
             raise ValueError(f"{name} must be an int >= {least}, got {value!r}")
@@ -307,6 +369,7 @@ def safety_filter(
     n_refine=N_REFINE,
     refine_rounds=REFINE_ROUNDS,
     newton_steps=NEWTON_STEPS,
+    projection_steps=PROJECTION_STEPS,
 ) -> FilterResult:
     """Minimise ``||u - u_nom||^2`` s.t. ``G_k u - b_k ||u|| >= c_k`` and ``|u_i| <= v_max``.
 
@@ -328,7 +391,9 @@ def safety_filter(
       :class:`FilterResult` (``u`` ``(2,)``; ``feasible``, ``violation``, ``active`` scalars).
       When no input is feasible, ``u`` is the least violating candidate and ``feasible`` is False.
     """
-    _check_static(top_k, norm_bound, n_ring, n_refine, refine_rounds, newton_steps)
+    _check_static(
+        top_k, norm_bound, n_ring, n_refine, refine_rounds, newton_steps, projection_steps
+    )
     operands = (u_nom, G, c, v_max) + (() if b is None else (b,))
     dtype = jnp.result_type(*operands, float)
     u_nom = jnp.asarray(u_nom, dtype)
@@ -368,28 +433,36 @@ def safety_filter(
     box = _normalise(jnp.asarray(_BOX_G, dtype), -jnp.broadcast_to(v, (4,)), jnp.zeros((4,), dtype))
     rows = _concat(rows, box)
 
+    # Candidates are evaluated on stop-gradient copies: only their directions carry derivatives.
+    fixed_rows, fixed_u, fixed_reach = jax.lax.stop_gradient((rows, u_nom, reach))
+
     def on_rays(thetas, caps):
         return jax.vmap(_on_ray, in_axes=(0, 0, None, None, None, None))(
-            thetas, caps, rows, u_nom, reach, rtol
+            thetas, caps, fixed_rows, fixed_u, fixed_reach, rtol
         )
 
     def on_rays_uncapped(thetas):
         return on_rays(thetas, jnp.broadcast_to(reach, thetas.shape))
 
-    # 1-4 and 6: ring, nominal direction, vertices, projections, u = 0.
-    ring = jnp.arange(n_ring, dtype=dtype) * (2.0 * math.pi / n_ring)
-    thetas = jnp.concatenate(
+    # 2-4 and 6: nominal direction, vertices, projections, u = 0 (cap 0); then the ring (1).
+    closed_form = jnp.concatenate(
         [
-            ring,
             _safe_atan2(u_nom[1], u_nom[0])[None],
             _vertex_directions(rows),
-            _projection_directions(rows, u_nom),
+            _projection_directions(rows, u_nom, projection_steps),
+            jnp.zeros((1,), dtype),
         ]
     )
-    cand = on_rays_uncapped(thetas)
-    zero = on_rays(jnp.zeros((1,), dtype), jnp.zeros((1,), dtype))
-    cand = _concat(cand, zero)
-    best = _take(cand, _best_index(cand, rtol))
+    ring = jnp.arange(n_ring, dtype=dtype) * (2.0 * math.pi / n_ring)
+    caps = jnp.full(closed_form.shape[0] + n_ring, reach).at[closed_form.shape[0] - 1].set(0.0)
+    cand = on_rays(jnp.concatenate([closed_form, ring]), caps)
+    n_closed = closed_form.shape[0]
+    closed, ringed = (
+        jax.tree.map(lambda x, sl=sl: x[sl], cand)
+        for sl in (slice(None, n_closed), slice(n_closed, None))
+    )
+    scale = jax.lax.stop_gradient(_norm(u_nom))
+    best = _merge(_take(closed, _best_index(closed, rtol)), ringed, rtol, scale)
 
     # 5: bracketing refinement (the optimum lies within one sample spacing of the best sample),
     # then safeguarded Newton steps. Loops are scans so the body compiles once.
@@ -402,16 +475,22 @@ def safety_filter(
     # function theorem (below).
     def refine(best, half_width):
         theta = jax.lax.stop_gradient(best.theta[0])
-        return _merge(best, on_rays_uncapped(theta + half_width * offsets), rtol), None
+        return _merge(best, on_rays_uncapped(theta + half_width * offsets), rtol, scale), None
 
     best, _ = jax.lax.scan(refine, best, half_widths)
     newton_window = 2.0 * math.pi / n_ring * shrink**refine_rounds
 
+    # Newton from the best direction and from its two grid neighbours: the optimum lies between
+    # the neighbours, possibly on a different smooth piece of f than the best (near a kink).
+    starts = jnp.asarray([-newton_window, 0.0, newton_window], dtype)
+
     def newton(best, _):
-        theta = jax.lax.stop_gradient(best.theta[0])
-        slope, curvature = jax.lax.stop_gradient(_cost_derivatives(theta, rows, u_nom, reach))
+        theta = jax.lax.stop_gradient(best.theta[0]) + starts
+        slope, curvature = jax.vmap(_cost_derivatives, in_axes=(0, None, None, None))(
+            theta, fixed_rows, fixed_u, fixed_reach
+        )
         theta = _newton_direction(theta, slope, curvature, newton_window)
-        return _merge(best, on_rays_uncapped(theta[None]), rtol), None
+        return _merge(best, on_rays_uncapped(theta), rtol, scale), None
 
     best, _ = jax.lax.scan(newton, best, None, length=newton_steps)
 

@@ -52,6 +52,9 @@ def _instance(rng, cone, k_max=K_MAX, degenerate=True):
     else:  # lines through random points of (a bit more than) the box
         p = rng.uniform(-1.3 * v, 1.3 * v, (K, 2))
         c = np.einsum("ij,ij->i", G, p) - b * np.linalg.norm(p, axis=1)
+    if rng.random() < 0.2:  # boundaries passing close to the origin (steep in polar terms)
+        near = rng.random(K) < 0.5
+        c[near] = rng.choice([-1.0, 1.0], near.sum()) * 10 ** rng.uniform(-7, -1, near.sum()) * v
     p = 1.0 if degenerate else 0.0
     if K >= 2 and rng.random() < 0.15 * p:  # coincident rows
         G[1], c[1], b[1] = G[0], c[0], b[0]
@@ -376,7 +379,7 @@ _batched_filter_top4 = jax.jit(
 
 def test_top_k_pruning_matches_full_search():
     rng = np.random.default_rng(3)
-    n, K = 512, 12
+    n, K = N_INSTANCES, 12  # the shape of the cross-checks: _batched_filter compiles once
     u_nom, G, c, b, v = _obstacle_instances(rng, n, K)
     pad = K_MAX - K  # masked garbage rows must not be picked by the pruning either
     batch = dict(
@@ -409,7 +412,7 @@ def test_conservative_mode_is_the_exact_qp_with_shifted_c():
     for _ in range(100):
         inst = _instance(rng, cone=True, k_max=K_SMALL)
         out = _filter_small_conservative(*_args(inst))
-        shifted = dict(inst, c=inst["c"] + inst["b"] * math.sqrt(2) * inst["v"], b=0 * inst["b"])
+        shifted = dict(inst, c=inst["c"] + inst["b"] * (math.sqrt(2) * inst["v"]), b=0 * inst["b"])
         out_shifted = _filter_small(*_args(shifted))
         np.testing.assert_allclose(out.u, out_shifted.u, rtol=0, atol=1e-12)
         assert out.feasible == out_shifted.feasible
@@ -489,11 +492,12 @@ def _loss(u_nom, G, c, b, mask, v):
 
 
 _grads = jax.jit(jax.vmap(jax.grad(_loss, argnums=(0, 1, 2, 3), has_aux=True)))
+N_GRAD = 128  # batch size of every _grads call (one compile)
 
 
 def test_gradients_are_finite_and_right_for_a_projection():
     rng = np.random.default_rng(5)
-    insts = [_instance(rng, cone=n % 2 == 1, k_max=K_SMALL) for n in range(256)]
+    insts = [_instance(rng, cone=n % 2 == 1, k_max=K_SMALL) for n in range(N_GRAD - 3)]
     insts.append(dict(insts[0], u_nom=np.zeros(2), c=np.zeros(K_SMALL)))  # u = 0 optimum
     insts.append(dict(insts[1], G=0 * insts[1]["G"]))  # all-zero gradients
     # one active half-plane g . u >= 1: u = u_nom + (1 - g . u_nom) g / |g|^2
@@ -518,7 +522,7 @@ def test_gradients_match_finite_differences():
     optimum. (Finite differences of the filter itself are accurate to ~1e-4; kinks are rare.
     The least-violating input of an infeasible problem has no meaningful derivative.)"""
     rng = np.random.default_rng(8)
-    insts = [_instance(rng, n % 2 == 1, k_max=K_SMALL, degenerate=False) for n in range(120)]
+    insts = [_instance(rng, n % 2 == 1, k_max=K_SMALL, degenerate=False) for n in range(N_GRAD)]
     batch = _batch(insts)
     grads, feasible = _grads(*_args(batch))
     d_unom, _, d_c, d_b = (np.asarray(d) for d in grads)
