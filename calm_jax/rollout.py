@@ -215,6 +215,9 @@ def step(carry: Carry, key, world: World, tables: LipschitzTables, p: RunParams,
         | _int(~finite) * STATUS_NONFINITE | _int(~out["covered"]) * STATUS_UNCOVERED, 0)
     done = carry.done | reached | deadlocked | ~finite
     dist = jnp.linalg.norm(carry.x - out["x_hat"])
+    # P1 up to the rounding of the positions themselves (an error truncated exactly at eps
+    # must not count as a violation in float32)
+    p1_tol = 8 * jnp.finfo(dist.dtype).eps * (1.0 + jnp.max(jnp.abs(carry.x)))
     n_alive = _int(alive)
     new = Carry(
         t=t + 1, x=x_new, sup=new_sup, done=done, status=status, s_best=s_best, t_best=t_best,
@@ -225,7 +228,7 @@ def step(carry: Carry, key, world: World, tables: LipschitzTables, p: RunParams,
         sum_intervention=carry.sum_intervention
         + jnp.where(alive & out["active"], safe_norm(u - out["u_nom"]), 0.0),
         n_infeasible=carry.n_infeasible + n_alive * _int(~out["feasible"]),
-        n_p1=carry.n_p1 + n_alive * _int(dist > out["eps"]),
+        n_p1=carry.n_p1 + n_alive * _int(dist > out["eps"] + p1_tol),
         n_switches=carry.n_switches + _int(switched),
         sum_beta=carry.sum_beta + jnp.where(alive, out["beta"], 0.0),
         min_traversed=jnp.where(alive & between, jnp.minimum(carry.min_traversed, w_here),
