@@ -180,9 +180,13 @@ def _on_ray(theta, cap, rows, u_nom, reach, rtol):
     along = u_nom @ e
     lo = jnp.maximum(jnp.max(lo_k), 0.0)
     hi = jnp.minimum(jnp.min(hi_k), cap)
+    # Empty interval (an infeasible ray, or a vertex direction off by rounding): balance the
+    # violations |q| |rho - bound| of the binding lower and upper rows, inside the box.
+    w_lo, w_hi = jnp.abs(q[jnp.argmax(lo_k)]), jnp.abs(q[jnp.argmin(hi_k)])
+    w = w_lo + w_hi
+    balanced = jnp.where(w > 0, (lo * w_lo + hi * w_hi) / jnp.where(w > 0, w, 1.0), lo)
     hi_box = jnp.min(hi_k[-4:])  # the box rows come last
-    # Infeasible ray: go as far as the box allows towards the lower bounds.
-    rho = jnp.where(lo <= hi, jnp.clip(along, lo, hi), jnp.minimum(lo, hi_box))
+    rho = jnp.where(lo <= hi, jnp.clip(along, lo, hi), jnp.clip(balanced, 0.0, hi_box))
     rho = jnp.minimum(rho, cap)
     slack = rho * q - rows.c  # normalised units; equals G.u - b||u|| - c for rho >= 0
     tol = 0.5 * rtol * (1.0 / rows.scale + jnp.abs(rows.c) + (rows.g_norm + jnp.abs(rows.b)) * rho)
@@ -333,6 +337,85 @@ def _newton_direction(theta, slope, curvature, max_step):
     return theta + jnp.clip(jnp.where(ok, newton, down), -max_step, max_step)
 
 
+def _search(rows, u_nom, reach, rtol, n_ring, n_refine, refine_rounds, newton_steps, n_proj):
+    """Candidates 1-6 of the module docstring; returns the best as a ``(1,)`` candidate and the
+    final sample spacing (the optimum lies within it of the best direction).
+
+    Candidates are evaluated on stop-gradient copies of the rows: only the closed-form
+    directions (2-4) carry derivatives; the search directions (1, 5) carry none.
+    """
+    dtype = u_nom.dtype
+    fixed_rows, fixed_u, fixed_reach = jax.lax.stop_gradient((rows, u_nom, reach))
+
+    def on_rays(thetas, caps):
+        return jax.vmap(_on_ray, in_axes=(0, 0, None, None, None, None))(
+            thetas, caps, fixed_rows, fixed_u, fixed_reach, rtol
+        )
+
+    def on_rays_uncapped(thetas):
+        return on_rays(thetas, jnp.broadcast_to(fixed_reach, thetas.shape))
+
+    # 2-4 and 6 (nominal direction, vertices, projections, u = 0 with cap 0), then the ring (1).
+    closed_form = jnp.concatenate(
+        [
+            _safe_atan2(u_nom[1], u_nom[0])[None],
+            _vertex_directions(rows),
+            _projection_directions(rows, u_nom, n_proj),
+            jnp.zeros((1,), dtype),
+        ]
+    )
+    n_closed = closed_form.shape[0]
+    ring = jnp.arange(n_ring, dtype=dtype) * (2.0 * math.pi / n_ring)
+    caps = jnp.full(n_closed + n_ring, fixed_reach).at[n_closed - 1].set(0.0)
+    cand = on_rays(jnp.concatenate([closed_form, ring]), caps)
+    closed, ringed = (
+        jax.tree.map(lambda x, sl=sl: x[sl], cand)
+        for sl in (slice(None, n_closed), slice(n_closed, None))
+    )
+    scale = _norm(fixed_u)
+    best = _merge(_take(closed, _best_index(closed, rtol)), ringed, rtol, scale)
+
+    # 5: bracketing refinement (the optimum lies within one sample spacing of the best sample),
+    # then safeguarded Newton steps. Loops are scans so the body compiles once.
+    shrink = 2.0 / (n_refine - 1)
+    half_widths = jnp.asarray(2.0 * math.pi / n_ring * shrink ** np.arange(refine_rounds), dtype)
+    offsets = jnp.linspace(-1.0, 1.0, n_refine, dtype=dtype)
+
+    def refine(best, half_width):
+        theta = jax.lax.stop_gradient(best.theta[0])
+        return _merge(best, on_rays_uncapped(theta + half_width * offsets), rtol, scale), None
+
+    best, _ = jax.lax.scan(refine, best, half_widths)
+    window = 2.0 * math.pi / n_ring * shrink**refine_rounds
+
+    # Newton from the best direction and from its two grid neighbours: the optimum lies between
+    # the neighbours, possibly on a different smooth piece of f than the best (near a kink).
+    starts = jnp.asarray([-window, 0.0, window], dtype)
+
+    def newton(best, _):
+        theta = jax.lax.stop_gradient(best.theta[0]) + starts
+        slope, curvature = jax.vmap(_cost_derivatives, in_axes=(0, None, None, None))(
+            theta, fixed_rows, fixed_u, fixed_reach
+        )
+        theta = _newton_direction(theta, slope, curvature, window)
+        return _merge(best, on_rays_uncapped(theta), rtol, scale), None
+
+    best, _ = jax.lax.scan(newton, best, None, length=newton_steps)
+    return best, window
+
+
+def _implicit_direction(best, rows, u_nom, reach, window):
+    """The best direction, with the implicit-function derivative ``-d f' / f''`` attached where it
+    is a smooth stationary point of ``f`` (``|f' / f''| <= window``, ``f'' > 0``); elsewhere the
+    derivative of its closed form. The value is unchanged."""
+    theta = jax.lax.stop_gradient(best.theta[0])
+    slope, curvature = _cost_derivatives(theta, rows, u_nom, reach)
+    smooth = (curvature > 0) & jnp.isfinite(curvature) & jnp.isfinite(slope)
+    step = jnp.where(smooth, -slope / jnp.where(smooth, curvature, 1.0), 0.0)
+    stationary = smooth & (jnp.abs(jax.lax.stop_gradient(step)) <= window)
+    return jnp.where(stationary, theta + (step - jax.lax.stop_gradient(step)), best.theta[0])
+
+
 def _check_static(
     top_k, norm_bound, n_ring, n_refine, refine_rounds, newton_steps, projection_steps
 ):
@@ -385,7 +468,8 @@ def safety_filter(
       norm_bound: static; ``"exact"`` keeps ``||u||``; ``"conservative"`` replaces it by the box
         bound ``sqrt(2) v_max`` (rows become half-planes ``G_k u >= c_k + b_k sqrt(2) v_max``),
         and ``feasible``/``violation`` refer to those half-planes.
-      n_ring, n_refine, refine_rounds, newton_steps: static search resolution.
+      n_ring, n_refine, refine_rounds, newton_steps, projection_steps: static search
+        resolution (module docstring, items 1, 5 and 4).
 
     Returns:
       :class:`FilterResult` (``u`` ``(2,)``; ``feasible``, ``violation``, ``active`` scalars).
@@ -433,75 +517,10 @@ def safety_filter(
     box = _normalise(jnp.asarray(_BOX_G, dtype), -jnp.broadcast_to(v, (4,)), jnp.zeros((4,), dtype))
     rows = _concat(rows, box)
 
-    # Candidates are evaluated on stop-gradient copies: only their directions carry derivatives.
-    fixed_rows, fixed_u, fixed_reach = jax.lax.stop_gradient((rows, u_nom, reach))
-
-    def on_rays(thetas, caps):
-        return jax.vmap(_on_ray, in_axes=(0, 0, None, None, None, None))(
-            thetas, caps, fixed_rows, fixed_u, fixed_reach, rtol
-        )
-
-    def on_rays_uncapped(thetas):
-        return on_rays(thetas, jnp.broadcast_to(reach, thetas.shape))
-
-    # 2-4 and 6: nominal direction, vertices, projections, u = 0 (cap 0); then the ring (1).
-    closed_form = jnp.concatenate(
-        [
-            _safe_atan2(u_nom[1], u_nom[0])[None],
-            _vertex_directions(rows),
-            _projection_directions(rows, u_nom, projection_steps),
-            jnp.zeros((1,), dtype),
-        ]
+    best, window = _search(
+        rows, u_nom, reach, rtol, n_ring, n_refine, refine_rounds, newton_steps, projection_steps
     )
-    ring = jnp.arange(n_ring, dtype=dtype) * (2.0 * math.pi / n_ring)
-    caps = jnp.full(closed_form.shape[0] + n_ring, reach).at[closed_form.shape[0] - 1].set(0.0)
-    cand = on_rays(jnp.concatenate([closed_form, ring]), caps)
-    n_closed = closed_form.shape[0]
-    closed, ringed = (
-        jax.tree.map(lambda x, sl=sl: x[sl], cand)
-        for sl in (slice(None, n_closed), slice(n_closed, None))
-    )
-    scale = jax.lax.stop_gradient(_norm(u_nom))
-    best = _merge(_take(closed, _best_index(closed, rtol)), ringed, rtol, scale)
-
-    # 5: bracketing refinement (the optimum lies within one sample spacing of the best sample),
-    # then safeguarded Newton steps. Loops are scans so the body compiles once.
-    shrink = 2.0 / (n_refine - 1)
-    half_widths = jnp.asarray(2.0 * math.pi / n_ring * shrink ** np.arange(refine_rounds), dtype)
-    offsets = jnp.linspace(-1.0, 1.0, n_refine, dtype=dtype)
-
-    # The search directions carry no derivative (stop_gradient); derivatives come from the
-    # winning closed-form candidate or, at a smooth stationary point, from the implicit
-    # function theorem (below).
-    def refine(best, half_width):
-        theta = jax.lax.stop_gradient(best.theta[0])
-        return _merge(best, on_rays_uncapped(theta + half_width * offsets), rtol, scale), None
-
-    best, _ = jax.lax.scan(refine, best, half_widths)
-    newton_window = 2.0 * math.pi / n_ring * shrink**refine_rounds
-
-    # Newton from the best direction and from its two grid neighbours: the optimum lies between
-    # the neighbours, possibly on a different smooth piece of f than the best (near a kink).
-    starts = jnp.asarray([-newton_window, 0.0, newton_window], dtype)
-
-    def newton(best, _):
-        theta = jax.lax.stop_gradient(best.theta[0]) + starts
-        slope, curvature = jax.vmap(_cost_derivatives, in_axes=(0, None, None, None))(
-            theta, fixed_rows, fixed_u, fixed_reach
-        )
-        theta = _newton_direction(theta, slope, curvature, newton_window)
-        return _merge(best, on_rays_uncapped(theta), rtol, scale), None
-
-    best, _ = jax.lax.scan(newton, best, None, length=newton_steps)
-
-    # At a stationary point of f (f' = 0, f'' > 0) the optimum moves as d theta = -d f' / f''.
-    # Attach that derivative to the (unchanged) value of theta.
-    theta_value = jax.lax.stop_gradient(best.theta[0])
-    slope, curvature = _cost_derivatives(theta_value, rows, u_nom, reach)
-    smooth = (curvature > 0) & jnp.isfinite(curvature) & jnp.isfinite(slope)
-    step = jnp.where(smooth, -slope / jnp.where(smooth, curvature, 1.0), 0.0)
-    stationary = smooth & (jnp.abs(jax.lax.stop_gradient(step)) <= newton_window)
-    theta = jnp.where(stationary, theta_value + (step - jax.lax.stop_gradient(step)), best.theta[0])
+    theta = _implicit_direction(best, rows, u_nom, reach, window)
     rho = _on_ray(theta, best.cap[0], rows, u_nom, reach, rtol).rho
     u_polar = jnp.clip(rho * jnp.stack([jnp.cos(theta), jnp.sin(theta)]), -v, v)
 

@@ -414,8 +414,9 @@ def test_conservative_mode_is_the_exact_qp_with_shifted_c():
         out = _filter_small_conservative(*_args(inst))
         shifted = dict(inst, c=inst["c"] + inst["b"] * (math.sqrt(2) * inst["v"]), b=0 * inst["b"])
         out_shifted = _filter_small(*_args(shifted))
-        np.testing.assert_allclose(out.u, out_shifted.u, rtol=0, atol=1e-12)
         assert out.feasible == out_shifted.feasible
+        if out.feasible:  # (the least-violating input is not unique: compare optima only)
+            np.testing.assert_allclose(out.u, out_shifted.u, rtol=0, atol=1e-12)
         G, c, _ = _live(shifted)
         u_qp = _qp(inst["u_nom"], G, c, inst["v"])
         if u_qp is not None and out.feasible:
