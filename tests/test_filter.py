@@ -298,14 +298,11 @@ def test_finite_and_truthful_for_extreme_inputs(inst):
     _check_contract(_filter_small(*_args(inst)), inst, rtol=1e-10)
 
 
-_filter_small_f32 = jax.jit(_filter_one)
-
-
 @settings(max_examples=80, deadline=None)
 @given(_extreme_instance())
 def test_finite_and_truthful_in_float32(inst):
     inst32 = {k: (x if k == "mask" else np.asarray(x, np.float32)) for k, x in inst.items()}
-    out = _filter_small_f32(*_args(inst32, np.float32))
+    out = _filter_small(*_args(inst32, np.float32))  # a second compile, for float32
     assert out.u.dtype == jnp.float32 and out.violation.dtype == jnp.float32
     _check_contract(out, inst32, rtol=1e-6)
 
