@@ -46,6 +46,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from calm_jax._math import safe_sqrt
+
 N_RING = 64
 """Directions in the coarse ring."""
 N_REFINE = 16
@@ -102,11 +104,6 @@ class _Candidates(NamedTuple):
 
 # ---------------------------------------------------------------------------------------------
 # NaN-safe primitives (finite values and finite derivatives everywhere).
-
-
-def _safe_sqrt(x):
-    pos = x > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
 
 
 def _safe_norm2(x, y):
@@ -273,7 +270,7 @@ def _vertex_directions(rows):
     norm_a = _safe_norm2(a[:, 0], a[:, 1])
     phi = _safe_atan2(a[:, 1], a[:, 0])
     cos_half = jnp.clip(d / jnp.where(norm_a > 0, norm_a, 1.0), -1.0, 1.0)
-    half = jnp.arctan2(_safe_sqrt(1.0 - cos_half * cos_half), cos_half)
+    half = jnp.arctan2(safe_sqrt(1.0 - cos_half * cos_half), cos_half)
     return jnp.concatenate([phi + half, phi - half])
 
 
@@ -319,7 +316,7 @@ def _projection_directions(rows, u_nom, n_iter):
     quad_b = fixed_rows.G @ fixed_u
     disc = quad_b**2 - quad_a * (fixed_u @ fixed_u)
     beyond = (fixed_rows.c > 0) & (quad_a > 0) & (disc > 0)
-    exit_mu = (_safe_sqrt(disc) - quad_b) / jnp.where(beyond, quad_a, 1.0)
+    exit_mu = (safe_sqrt(disc) - quad_b) / jnp.where(beyond, quad_a, 1.0)
     mu0 = jnp.where(beyond, jnp.maximum(exit_mu, 0.0), 0.0)
     mu, _ = jax.lax.scan(newton, mu0, None, length=n_iter)
     _, phi, dphi = _shrink_path(mu, rows, u_nom)
