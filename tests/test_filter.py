@@ -168,27 +168,43 @@ def _slack(u, G, c, b):
     return G @ u - b * np.linalg.norm(u) - c
 
 
+def _compare_with_reference(instances, out, solve, infeasible):
+    """Check every instance against an independent solver.
+
+    ``solve(u_nom, G, c, b, v)`` -> reference u or None; ``infeasible(u_nom, G, c, b, v)`` ->
+    whether the reference proves the instance infeasible. Feasibility flags are compared only
+    where they survive a +/- MARGIN shift. -> (worst cost gap, worst |u - u_ref|, worst slack,
+    number compared, number of robust flags, disagreeing instance indices).
+    """
+    worst_gap, worst_du, worst_slack = -np.inf, 0.0, np.inf
+    n_compared, n_robust, disagree = 0, 0, []
+    for n, inst in enumerate(instances):
+        G, c, b = _live(inst)
+        u, v, u_nom = out.u[n], inst["v"], inst["u_nom"]
+        assert np.all(np.abs(u) <= v)
+        if out.feasible[n]:
+            worst_slack = min(worst_slack, _slack(u, G, c, b).min())
+        u_ref = solve(u_nom, G, c, b, v)
+        if u_ref is not None and out.feasible[n]:
+            n_compared += 1
+            worst_du = max(worst_du, np.linalg.norm(u - u_ref))
+            worst_gap = max(worst_gap, np.sum((u - u_nom) ** 2) - np.sum((u_ref - u_nom) ** 2))
+        delta = _margins(inst)
+        surely_feasible = solve(u_nom, G, c + delta, b, v * (1 - MARGIN)) is not None
+        surely_infeasible = infeasible(u_nom, G, c - delta, b, v * (1 + MARGIN))
+        n_robust += surely_feasible or surely_infeasible
+        if (surely_feasible and not out.feasible[n]) or (surely_infeasible and out.feasible[n]):
+            disagree.append(n)
+    return worst_gap, worst_du, worst_slack, n_compared, n_robust, disagree
+
+
 def test_half_planes_match_quadprog():
     rng = np.random.default_rng(0)
     instances = [_instance(rng, cone=False) for _ in range(N_INSTANCES)]
     out = _run_batch(_batch(instances))
-    worst_du, worst_slack, n_compared, n_robust, disagree = 0.0, np.inf, 0, 0, []
-    for n, inst in enumerate(instances):
-        G, c, b = _live(inst)
-        u, v = out.u[n], inst["v"]
-        assert np.all(np.abs(u) <= v)
-        if out.feasible[n]:
-            worst_slack = min(worst_slack, _slack(u, G, c, b).min())
-        u_qp = _qp(inst["u_nom"], G, c, v)
-        if u_qp is not None and out.feasible[n]:
-            n_compared += 1
-            worst_du = max(worst_du, np.linalg.norm(u - u_qp))
-        delta = _margins(inst)
-        surely_feasible = _qp(inst["u_nom"], G, c + delta, v * (1 - MARGIN)) is not None
-        surely_infeasible = _qp(inst["u_nom"], G, c - delta, v * (1 + MARGIN)) is None
-        n_robust += surely_feasible or surely_infeasible
-        if (surely_feasible and not out.feasible[n]) or (surely_infeasible and out.feasible[n]):
-            disagree.append(n)
+    _, worst_du, worst_slack, n_compared, n_robust, disagree = _compare_with_reference(
+        instances, out, lambda u_nom, G, c, b, v: _qp(u_nom, G, c, v),
+        lambda u_nom, G, c, b, v: _qp(u_nom, G, c, v) is None)
     print(
         f"\nb=0: {n_compared} compared, max |u - u_qp| = {worst_du:.2e}, min slack = "
         f"{worst_slack:.2e}, {n_robust} robust flags, {len(disagree)} disagreements"
@@ -203,27 +219,9 @@ def test_cones_match_clarabel():
     rng = np.random.default_rng(1)
     instances = [_instance(rng, cone=True) for _ in range(N_INSTANCES)]
     out = _run_batch(_batch(instances))
-    worst_gap, worst_slack, n_compared, n_robust, disagree = -np.inf, np.inf, 0, 0, []
-    for n, inst in enumerate(instances):
-        G, c, b = _live(inst)
-        u, v, u_nom = out.u[n], inst["v"], inst["u_nom"]
-        assert np.all(np.abs(u) <= v)
-        if out.feasible[n]:
-            worst_slack = min(worst_slack, _slack(u, G, c, b).min())
-        u_ref, _ = _socp(u_nom, G, c, b, v)
-        if u_ref is not None and out.feasible[n]:
-            n_compared += 1
-            gap = np.sum((u - u_nom) ** 2) - np.sum((u_ref - u_nom) ** 2)
-            worst_gap = max(worst_gap, gap)
-        delta = _margins(inst)
-        surely_feasible = _socp(u_nom, G, c + delta, b, v * (1 - MARGIN))[0] is not None
-        surely_infeasible = (
-            _socp(u_nom, G, c - delta, b, v * (1 + MARGIN))[1]
-            == clarabel.SolverStatus.PrimalInfeasible
-        )
-        n_robust += surely_feasible or surely_infeasible
-        if (surely_feasible and not out.feasible[n]) or (surely_infeasible and out.feasible[n]):
-            disagree.append(n)
+    worst_gap, _, worst_slack, n_compared, n_robust, disagree = _compare_with_reference(
+        instances, out, lambda *args: _socp(*args)[0],
+        lambda *args: _socp(*args)[1] == clarabel.SolverStatus.PrimalInfeasible)
     print(
         f"\nb>0: {n_compared} compared, max cost gap = {worst_gap:.2e}, min slack = "
         f"{worst_slack:.2e}, {n_robust} robust flags, {len(disagree)} disagreements"
