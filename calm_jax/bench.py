@@ -63,13 +63,13 @@ def bench_filter(k: int, batch: int, repeats: int, top_k: int = 4) -> dict:
     c = jnp.asarray(rng.uniform(-1.0, 0.3, (batch, k)))
     u_nom = jnp.asarray(rng.uniform(-1, 1, (batch, 2)))
     out = {"K": k, "batch": batch}
+
+    def solve(u, g, cc, bb=None):  # b = None: the exact half-plane QP (b known to be zero)
+        return safety_filter(u, g, cc, 1.0, bb, top_k=min(top_k, k))
+
+    fn = jax.jit(jax.vmap(solve))
     for name, b in (("b0", None), ("b_pos", jnp.asarray(rng.uniform(0, 0.3, (batch, k))))):
-        fn = jax.jit(jax.vmap(lambda u, g, cc, bb: safety_filter(u, g, cc, 1.0, bb,
-                                                                  top_k=min(top_k, k))))
-        args = (u_nom, G, c, b if b is not None else jnp.zeros_like(c))
-        if b is None:
-            fn = jax.jit(jax.vmap(lambda u, g, cc, _: safety_filter(u, g, cc, 1.0,
-                                                                     top_k=min(top_k, k))))
+        args = (u_nom, G, c) + (() if b is None else (b,))
         t0 = time.perf_counter()
         compiled = fn.lower(*args).compile()
         out[f"{name}_compile_s"] = time.perf_counter() - t0

@@ -212,10 +212,9 @@ def main(argv=None) -> None:
             e1[(cfg.world.name, cfg.robot.name, cfg.seed)] = m
             if cfg.seed == 0:
                 recs[(cfg.world.name, cfg.robot.name)] = res.records
-        elif e == "e2":
-            key = ov[0].split("=")[0].split(".")[-1]
-            e2[(key, float(ov[0].split("=")[1]) if "." in ov[0].split("=")[1]
-                else int(ov[0].split("=")[1]))] = m
+        elif e == "e2":  # one-at-a-time: the job's single override names the parameter
+            key = ov[0].split("=")[0].removeprefix("supervisor.")
+            e2[(key, getattr(cfg.supervisor, key))] = m
         elif e == "e3" and res.error is None:
             e3[cfg.perception.sigma_max] = m
             e3_recs[cfg.perception.sigma_max] = res.records

@@ -127,9 +127,8 @@ def half_width(cfg: C.Config) -> float:
 
 
 def _group_key(cfg: C.Config) -> tuple:
-    sim = dataclasses.replace(cfg.sim)
     return (cfg.world.cell, cfg.world.n_pairs, len(cfg.supervisor.betas),
-            tuple(sorted(dataclasses.asdict(sim).items())))
+            tuple(sorted(dataclasses.asdict(cfg.sim).items())))
 
 
 def _to_python(v):
