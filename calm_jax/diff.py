@@ -8,8 +8,8 @@ preconditions hold by construction:
     v_maxs    = cumsum(softplus(theta.v_steps))               > 0, non-decreasing (Def. 3)
     gain      = softplus(theta.gain)                          > 0
 
-What carries gradient: the closed-form filter (through the clip of rho and the analytic vertex
-directions), the margin, perception (sigma* through the ring max), the nominal controller and
+What carries gradient: the closed-form filter (through its winning candidate: clip, vertex or
+projection), the margin, perception (sigma* through the ring max), the nominal controller and
 the integration. What does not: supervisor switching (integer level, so each level's v_max gets
 the gradient of the steps spent at that level), deadlock / goal detection (they freeze the
 state), the filter's choice among candidates (piecewise), and the exact metrics. The loss uses

@@ -549,7 +549,7 @@ def test_one_trace_for_equal_shapes():
 
     def counted(u_nom, G, c, v, b):
         traces.append(1)
-        return safety_filter(u_nom, G, c, v, b, n_ring=8, refine_rounds=1, newton_steps=0)
+        return safety_filter(u_nom, G, c, v, b)
 
     f = jax.jit(counted)
     rng = np.random.default_rng(6)
