@@ -27,14 +27,16 @@ def input_matrix(p):
 
 def circle_barrier(p, center, radius):
     """h(p) = ||p - c|| - (r + d_robot / 2) for one circular obstacle; -> ()."""
-    return jnp.sqrt(jnp.sum((p - center) ** 2) + 1e-30) - (radius + D_ROBOT / 2)
+    dx, dy = p[0] - center[0], p[1] - center[1]  # components: no reduction over a size-2 axis
+    return jnp.sqrt(dx * dx + dy * dy + 1e-30) - (radius + D_ROBOT / 2)
 
 
 def lie_derivatives(h_fn, p):
     """(h, L_f h, L_g h) of a scalar barrier at p: shapes (), (), (2,)."""
     h, lfh = jax.jvp(h_fn, (p,), (drift(p),))
     grad = jax.grad(h_fn)(p)
-    return h, lfh, grad @ input_matrix(p)
+    g = input_matrix(p)
+    return h, lfh, grad[0] * g[0] + grad[1] * g[1]  # grad @ g, written out (no batched dot)
 
 
 def barrier_terms(p, world: World):

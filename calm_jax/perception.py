@@ -11,6 +11,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from calm_jax._math import safe_norm, safe_sqrt
 
@@ -66,12 +67,13 @@ def noise_sigma(x, world, perc: Perception):
                                perc)
 
 
-def ring_offsets(n_rings: int = N_RINGS, n_angles: int = N_ANGLES) -> jax.Array:
-    """Unit-disc sample pattern of eq. (18): centre plus n_rings rings, shape (1 + R*N, 2)."""
-    r = jnp.arange(1, n_rings + 1) / n_rings
-    th = 2 * jnp.pi * jnp.arange(n_angles) / n_angles
-    ring = r[:, None, None] * jnp.stack([jnp.cos(th), jnp.sin(th)], -1)[None]
-    return jnp.concatenate([jnp.zeros((1, 2)), ring.reshape(-1, 2)])
+def ring_offsets(n_rings: int = N_RINGS, n_angles: int = N_ANGLES) -> np.ndarray:
+    """Unit-disc sample pattern of eq. (18): centre plus n_rings rings, shape (1 + R*N, 2)
+    (host constants)."""
+    r = np.arange(1, n_rings + 1) / n_rings
+    th = 2 * np.pi * np.arange(n_angles) / n_angles
+    ring = r[:, None, None] * np.stack([np.cos(th), np.sin(th)], -1)[None]
+    return np.concatenate([np.zeros((1, 2)), ring.reshape(-1, 2)])
 
 
 def ring_covering_radius(n_rings: int = N_RINGS, n_angles: int = N_ANGLES) -> float:
@@ -93,11 +95,15 @@ def sigma_star(x_hat, world, perc: Perception, radius=None):
     radius = perc.eps_max if radius is None else radius
     off = ring_offsets()  # (N, 2)
     rel = x_hat[None] - world.beacons  # (B, 2)
-    # ||x_hat + radius o - c_r||^2 expanded: one fused (N, B) pass instead of (N, B, 2)
-    d2 = (jnp.sum(rel**2, -1)[None, :] + radius**2 * jnp.sum(off**2, -1)[:, None]
-          + 2 * radius * (off @ rel.T))
-    mags = jnp.clip(1.0 - safe_sqrt(d2) / perc.s_max, 0.0, 1.0)
-    s_min = jnp.min(jnp.sum(jnp.where(world.beacon_mask[None, :], mags, 0.0), -1))
+    # S at every sample, accumulated beacon by beacon (B is static): elementwise over the
+    # samples, with ||x_hat + radius o - c_r||^2 expanded (no dot, no reduction over beacons)
+    mags = jnp.zeros(off.shape[:1], x_hat.dtype)
+    for r in range(rel.shape[0]):
+        d2 = (rel[r, 0] ** 2 + rel[r, 1] ** 2 + radius**2 * np.sum(off**2, -1)
+              + 2 * radius * (off[:, 0] * rel[r, 0] + off[:, 1] * rel[r, 1]))
+        mag = jnp.clip(1.0 - safe_sqrt(d2) / perc.s_max, 0.0, 1.0)
+        mags = mags + jnp.where(world.beacon_mask[r], mag, 0.0)
+    s_min = jnp.min(mags)
     ring_max = _sigma_of_magnitude(s_min, perc)  # sigma decreases with S: max sigma = min S
     d = safe_norm(rel)
     n_near = jnp.sum(world.beacon_mask & (d < perc.s_max + radius))
