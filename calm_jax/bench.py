@@ -78,6 +78,50 @@ def bench_filter(k: int, batch: int, repeats: int, top_k: int = 4) -> dict:
     return out
 
 
+def bench_cbfpy(batch: int, repeats: int, k: int = 2) -> dict | None:
+    """The same half-plane filter (K rows ``G u >= -h(z)``, box ``|u_i| <= 1``, b = 0) solved
+    by cbfpy (a registry JAX CBF library; iterative QP by qpax) and by ours, in one run, on the
+    same ``batch`` states; None if cbfpy is not installed (``pip install cbfpy``)."""
+    try:
+        from cbfpy import CBF, CBFConfig
+    except ImportError:
+        return None
+    rng = np.random.default_rng(0)
+    th = rng.uniform(0, 2 * np.pi, k)
+    G = np.stack([np.cos(th), np.sin(th)], -1)
+    offset = rng.uniform(0.0, 1.0, k)
+    z = jnp.asarray(rng.uniform(-1.5, 1.5, (batch, 2)))
+    u_nom = jnp.asarray(rng.uniform(-1, 1, (batch, 2)))
+    Gj, offj = jnp.asarray(G, z.dtype), jnp.asarray(offset, z.dtype)
+
+    class _Config(CBFConfig):  # single integrator, K affine barriers h(z) = G z + offset
+        def __init__(self):
+            super().__init__(n=2, m=2, u_min=-jnp.ones(2), u_max=jnp.ones(2), relax_qp=False)
+
+        def f(self, z):
+            return jnp.zeros_like(z)
+
+        def g(self, z):
+            return jnp.eye(2)
+
+        def h_1(self, z):
+            return Gj @ z + offj
+
+    cbf = CBF.from_config(_Config())
+    theirs = jax.jit(jax.vmap(cbf.safety_filter))
+    ours = jax.jit(jax.vmap(lambda z, u: safety_filter(u, Gj, -(Gj @ z + offj), 1.0)))
+    out = {"K": k, "batch": batch}
+    for name, fn in (("cbfpy", theirs), ("calm_jax", lambda z, u: ours(z, u).u)):
+        jax.block_until_ready(fn(z, u_nom))
+        out[f"{name}_solves_per_s"] = batch / _timed(fn, z, u_nom, repeats=repeats)
+    u_theirs, res = np.asarray(theirs(z, u_nom)), ours(z, u_nom)
+    both = np.asarray(res.feasible) & np.all(np.isfinite(u_theirs), -1)
+    out["compared"] = int(both.sum())  # cbfpy (relax_qp=False) returns NaN where infeasible
+    out["max_abs_diff"] = float(np.max(np.abs(u_theirs - np.asarray(res.u))[both], initial=0.0))
+    out["speedup"] = out["calm_jax_solves_per_s"] / out["cbfpy_solves_per_s"]
+    return out
+
+
 def bench_tables(name: str, world, cell: float = 0.5, n_pairs: int = 64) -> dict:
     """Lipschitz table build: first call (compile + run) and a second (run) in seconds, the
     table's size and the process's peak memory."""
@@ -113,6 +157,8 @@ def main(argv=None) -> None:
     ap.add_argument("--filter-k", default="2,8,30", help="K values for the filter-alone mode")
     ap.add_argument("--filter-batch", type=int, default=1024)
     ap.add_argument("--tables", action="store_true", help="also time the Lipschitz table build")
+    ap.add_argument("--compare", action="store_true",
+                    help="also time cbfpy (if installed) on the same K = 2 half-plane filter")
     ap.add_argument("--json", default=None, help="write all figures to this JSON file")
     a = ap.parse_args(argv)
     rows, frows, trows = [], [], []
@@ -145,13 +191,24 @@ def main(argv=None) -> None:
             frows.append(f)
             print(f"{k:>4}{f['b0_solves_per_s'] / 1e6:>16.3f}"
                   f"{f['b_pos_solves_per_s'] / 1e6:>16.3f}", flush=True)
+    crow = None
+    if a.compare:
+        crow = bench_cbfpy(a.filter_batch, a.repeats)
+        if crow is None:
+            print("\ncompare: cbfpy is not installed (pip install cbfpy); skipped")
+        else:
+            print(f"\nK = 2, b = 0, batch {a.filter_batch}: cbfpy "
+                  f"{crow['cbfpy_solves_per_s'] / 1e6:.4f} M solves/s, calm_jax "
+                  f"{crow['calm_jax_solves_per_s'] / 1e6:.3f} M solves/s "
+                  f"({crow['speedup']:.0f}x); max |u - u_cbfpy| = {crow['max_abs_diff']:.1e} over "
+                  f"{crow['compared']} feasible instances")
     if a.json:
         write_json(a.json, {
             "machine": {"platform": platform.platform(), "processor": platform.processor(),
                         "cpu_count": __import__("os").cpu_count(), "python": sys.version},
             "jax": jax.__version__, "backend": jax.default_backend(),
             "devices": [str(d) for d in jax.devices()], "rollout": rows, "filter": frows,
-            "tables": trows})
+            "tables": trows, "compare": crow})
 
 
 if __name__ == "__main__":
