@@ -161,6 +161,7 @@ def main(argv=None) -> None:
                     help="also time cbfpy (if installed) on the same K = 2 half-plane filter")
     ap.add_argument("--json", default=None, help="write all figures to this JSON file")
     a = ap.parse_args(argv)
+    sweep.enable_host_devices()  # (no compilation cache: compile times are measured)
     rows, frows, trows = [], [], []
     if a.tables:
         from calm_jax.world import gap_world

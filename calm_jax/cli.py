@@ -63,7 +63,7 @@ def _app(cfg: DictConfig):
 
 def main() -> None:
     C.register_configs()
-    sweep.enable_compilation_cache()
+    sweep.setup_process()
     _app()
 
 

@@ -190,7 +190,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="calm-jax-reproduce", description=__doc__)
     ap.add_argument("--out", default="calm_jax_results", help="output folder")
     a = ap.parse_args(argv)
-    sweep.enable_compilation_cache()
+    sweep.setup_process()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

@@ -386,7 +386,7 @@ def main(argv: list[str] | None = None) -> None:
         argv = ["+study=seeds", *argv]
     sys.argv = [sys.argv[0], *argv]
     C.register_configs()
-    sweep.enable_compilation_cache()
+    sweep.setup_process()
     hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")(_main_app)()
 
 

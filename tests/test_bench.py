@@ -1,6 +1,7 @@
 """calm-jax-bench: the command runs end to end and writes every figure it prints."""
 
 import json
+import os
 
 import jax
 import pytest
@@ -8,7 +9,8 @@ import pytest
 from calm_jax import bench
 
 
-def test_bench_writes_json(tmp_path, capsys):
+def test_bench_writes_json(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # main() may extend it
     out = tmp_path / "bench.json"
     bench.main(["--batches", "2", "--robots", "r0", "--steps", "4", "--filter-k", "2",
                 "--filter-batch", "8", "--repeats", "1", "--json", str(out)])

@@ -28,3 +28,17 @@ def test_four_host_devices_match_one():
     one, four = _run(1), _run(4)
     assert one["devices"] == 1 and four["devices"] == 4
     assert four["metrics"] == one["metrics"]
+
+
+def test_enable_host_devices_sets_xla_flags_once(monkeypatch):
+    from calm_jax import sweep
+
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_foo=1")
+    monkeypatch.delenv("CALM_JAX_HOST_DEVICES", raising=False)
+    assert sweep.enable_host_devices(6) == 4  # a power of two divides the padded batches
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_foo=1 --xla_force_host_platform_device_count=4"
+    sweep.enable_host_devices(8)  # a count already set is left alone
+    assert os.environ["XLA_FLAGS"].count("device_count") == 1
+    monkeypatch.setenv("XLA_FLAGS", "")
+    monkeypatch.setenv("CALM_JAX_HOST_DEVICES", "off")
+    assert sweep.enable_host_devices() == 1 and os.environ["XLA_FLAGS"] == ""
