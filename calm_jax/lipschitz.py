@@ -21,6 +21,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from calm_jax.barrier import circle_barrier, lie_derivatives
 from calm_jax.world import World
@@ -52,26 +53,23 @@ jax.tree_util.register_dataclass(
 
 def _project_safe(z, center, radius_b):
     """Radial projection of z onto the closed safe set ||z - c|| >= R of one obstacle."""
-    d = z - center
-    n = jnp.sqrt(jnp.sum(d**2) + 1e-30)
-    return center + d * jnp.maximum(n, radius_b) / n
-
-
-def _quantities(z, center, radius):
-    """m(z) = (L_f h, L_g h, h) flattened to (4,) for one obstacle."""
-    h, lfh, lgh = lie_derivatives(lambda p: circle_barrier(p, center, radius), z)
-    return jnp.concatenate([lfh[None], lgh, h[None]])
+    dx, dy = z[0] - center[0], z[1] - center[1]  # components: no size-2 reductions on CPU
+    n = jnp.sqrt(dx * dx + dy * dy + 1e-30)
+    grow = jnp.maximum(n, radius_b) / n
+    return jnp.stack([center[0] + dx * grow, center[1] + dy * grow])
 
 
 def pair_slopes(z1, z2, center, radius, radius_b):
-    """Finite-difference slopes (eq. 10) of the three quantities between two points of the
+    """Finite-difference slopes (eq. 10) of m = (L_f h, L_g h, h) between two points of the
     safe set (both projected onto it first); -> (3,)."""
     z1 = _project_safe(z1, center, radius_b)
     z2 = _project_safe(z2, center, radius_b)
-    m1, m2 = _quantities(z1, center, radius), _quantities(z2, center, radius)
-    dist = jnp.linalg.norm(z1 - z2)
-    diff = jnp.stack([jnp.abs(m1[0] - m2[0]), jnp.linalg.norm(m1[1:3] - m2[1:3]),
-                      jnp.abs(m1[3] - m2[3])])
+    (h1, f1, g1), (h2, f2, g2) = (
+        lie_derivatives(lambda p: circle_barrier(p, center, radius), z) for z in (z1, z2))
+    dx, dy = z1[0] - z2[0], z1[1] - z2[1]
+    dist = jnp.sqrt(dx * dx + dy * dy)
+    gx, gy = g1[0] - g2[0], g1[1] - g2[1]
+    diff = jnp.stack([jnp.abs(f1 - f2), jnp.sqrt(gx * gx + gy * gy), jnp.abs(h1 - h2)])
     return jnp.where(dist > 1e-9, diff / jnp.maximum(dist, 1e-9), 0.0)
 
 
@@ -80,6 +78,26 @@ def _analytic_sup(dist_to_center, radius_b):
     return jnp.stack([jnp.zeros_like(dist_to_center),
                       1.0 / jnp.maximum(dist_to_center, radius_b),
                       jnp.ones_like(dist_to_center)])
+
+
+RANK_SORT_MAX = 32
+"""Slope sets up to this size are sorted by ranking (O(N^2) compares, vectorised): 2.6x faster
+than ``jnp.sort`` on CPU for N = 16 (the studies' size); larger ones use ``jnp.sort``."""
+
+
+def _sort_rows(s):
+    """Sort along the last axis, ascending: ``(..., N)`` -> ``(..., N)``."""
+    n = s.shape[-1]
+    if n > RANK_SORT_MAX:
+        return jnp.sort(s, axis=-1)
+    lead = (1,) * (s.ndim - 1)  # explicit ranks for the (n, n) constants
+    i = np.arange(n)
+    earlier = (i[None, :] < i[:, None]).reshape(lead + (n, n))
+    # element a's position = #{b: s_b < s_a} + #{b < a: s_b == s_a} (a permutation, ties kept)
+    before = (s[..., None, :] < s[..., :, None]) | ((s[..., None, :] == s[..., :, None]) & earlier)
+    rank = jnp.sum(before, axis=-1)
+    at = rank[..., :, None] == i.reshape(lead + (1, n))  # (..., element, position)
+    return jnp.sum(jnp.where(at, s[..., :, None], 0.0), axis=-2)
 
 
 def global_constants(key, world: World, n_pairs: int = 20000, *, certified: bool = True):
@@ -139,13 +157,12 @@ def build_tables_on_grid(key, world: World, cell, *, nx: int, ny: int, n_pairs: 
     radius_b = world.barrier_radii
 
     def cell_obstacle(p, corner, c, r, rb):
-        s = jax.vmap(lambda q: pair_slopes(q[0], q[1], c, r, rb))(p)  # (N, 3)
-        s = jnp.sort(s, axis=0)
+        s = _sort_rows(jax.vmap(lambda q: pair_slopes(q[0], q[1], c, r, rb), out_axes=1)(p))
         if certified:
             nearest = jnp.clip(c, corner, corner + cell)
             sup = _analytic_sup(jnp.linalg.norm(c - nearest), rb)
-            s = s.at[-1].set(jnp.maximum(s[-1], sup))
-        return s.T  # (3, N)
+            s = s.at[:, -1].set(jnp.maximum(s[:, -1], sup))
+        return s
 
     per_cell = jax.vmap(jax.vmap(cell_obstacle, (None, None, 0, 0, 0)), (0, 0, None, None, None))
     per_grid = jax.vmap(per_cell, (0, 0, None, None, None))

@@ -89,3 +89,13 @@ def test_low_percentiles_shrink_the_envelope(gap_tables):
     e40, _ = envelope(tabs, 0, xh, 0.3, 40.0, window_size(0.5, 0.7))
     e100, _ = envelope(tabs, 0, xh, 0.3, 100.0, window_size(0.5, 0.7))
     assert float(e40[10, 2]) < 0.8 * float(e100[10, 2])
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(1, 40), st.integers(0, 2**31 - 1), st.booleans())
+def test_sort_rows_is_a_sort(n, seed, ties):
+    from calm_jax.lipschitz import _sort_rows
+
+    rng = np.random.default_rng(seed)
+    x = rng.integers(0, 4, (3, 5, n)).astype(float) if ties else rng.normal(size=(3, 5, n))
+    np.testing.assert_array_equal(np.asarray(_sort_rows(jnp.asarray(x))), np.sort(x, -1))
