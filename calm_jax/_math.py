@@ -11,5 +11,10 @@ def safe_sqrt(x):
 
 
 def safe_norm(v, axis=-1):
-    """Euclidean norm along ``axis`` with a zero (not NaN) gradient at v = 0."""
+    """Euclidean norm along ``axis`` with a zero (not NaN) gradient at v = 0. A size-2 axis
+    (every 2-D vector here) is summed as two components: a reduction over it is a slow
+    library call on CPU."""
+    if v.shape[axis] == 2:
+        x, y = jnp.moveaxis(v, axis, 0)
+        return safe_sqrt(x * x + y * y)
     return safe_sqrt(jnp.sum(v**2, axis=axis))

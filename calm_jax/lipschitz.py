@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from calm_jax._math import safe_norm
 from calm_jax.barrier import circle_barrier, lie_derivatives
 from calm_jax.world import World
 
@@ -160,7 +161,7 @@ def build_tables_on_grid(key, world: World, cell, *, nx: int, ny: int, n_pairs: 
         s = _sort_rows(jax.vmap(lambda q: pair_slopes(q[0], q[1], c, r, rb), out_axes=1)(p))
         if certified:
             nearest = jnp.clip(c, corner, corner + cell)
-            sup = _analytic_sup(jnp.linalg.norm(c - nearest), rb)
+            sup = _analytic_sup(safe_norm(c - nearest), rb)
             s = s.at[:, -1].set(jnp.maximum(s[:, -1], sup))
         return s
 

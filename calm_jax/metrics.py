@@ -15,9 +15,9 @@ def _chords(p, c1, r1, c2, r2):
 
     def interval(c, r):
         d = c - p
-        t = vh @ d
-        perp = d - t * vh
-        return t, safe_sqrt(r**2 - perp @ perp)
+        t = vh[0] * d[0] + vh[1] * d[1]  # components: no batched 2-vector dots on CPU
+        px, py = d[0] - t * vh[0], d[1] - t * vh[1]
+        return t, safe_sqrt(r**2 - px * px - py * py)
 
     return interval(c1, r1), interval(c2, r2)
 

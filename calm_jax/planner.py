@@ -14,42 +14,47 @@ LOOKAHEAD = 1.0
 
 
 def _segments(route):
-    a, b = route[:-1], route[1:]
-    d = b - a
-    length = jnp.sqrt(jnp.sum(d**2, -1))
+    """Segment starts, directions, lengths and cumulative arclength of a (P, 2) polyline, as
+    x / y components (no size-2 reductions: they are slow library calls on CPU)."""
+    ax, ay = route[:-1, 0], route[:-1, 1]
+    dx, dy = route[1:, 0] - ax, route[1:, 1] - ay
+    length = jnp.sqrt(dx * dx + dy * dy)
     cum = jnp.concatenate([jnp.zeros((1,), route.dtype), jnp.cumsum(length)])
-    return a, d, length, cum
+    return ax, ay, dx, dy, length, cum
 
 
 def route_length(route):
     """Total arclength of the polyline; -> ()."""
-    return _segments(route)[3][-1]
+    return _segments(route)[-1][-1]
 
 
 def route_progress(p, route):
     """Arclength s of the point of the route closest to p; p (2,) -> ()."""
-    a, d, length, cum = _segments(route)
-    t = jnp.clip(jnp.sum((p[None] - a) * d, -1) / jnp.maximum(length**2, 1e-12), 0.0, 1.0)
-    dist2 = jnp.sum((a + t[:, None] * d - p[None]) ** 2, -1)
-    dist2 = jnp.where(length > 1e-9, dist2, jnp.inf)
+    ax, ay, dx, dy, length, cum = _segments(route)
+    rx, ry = p[0] - ax, p[1] - ay
+    t = jnp.clip((rx * dx + ry * dy) / jnp.maximum(length**2, 1e-12), 0.0, 1.0)
+    ex, ey = t * dx - rx, t * dy - ry
+    dist2 = jnp.where(length > 1e-9, ex * ex + ey * ey, jnp.inf)
     i = jnp.argmin(dist2)
     return cum[i] + t[i] * length[i]
 
 
 def route_point(s, route):
     """Point at arclength s (clipped to the route); -> (2,)."""
-    a, d, length, cum = _segments(route)
+    ax, ay, dx, dy, length, cum = _segments(route)
     s = jnp.clip(s, 0.0, cum[-1])
-    i = jnp.clip(jnp.searchsorted(cum, s, side="right") - 1, 0, length.shape[0] - 1)
-    t = jnp.where(length[i] > 1e-9, (s - cum[i]) / jnp.maximum(length[i], 1e-12), 0.0)
-    return a[i] + jnp.clip(t, 0.0, 1.0) * d[i]
+    i = jnp.clip(jnp.searchsorted(cum, s, side="right", method="compare_all") - 1, 0,
+                 length.shape[0] - 1)
+    t = jnp.clip(jnp.where(length[i] > 1e-9, (s - cum[i]) / jnp.maximum(length[i], 1e-12), 0.0),
+                 0.0, 1.0)
+    return jnp.stack([ax[i] + t * dx[i], ay[i] + t * dy[i]])
 
 
 def nominal_control(x_hat, route, v_max, gain):
     """u_nom = gain * (carrot - x_hat), its norm capped at v_max; -> (2,)."""
     carrot = route_point(route_progress(x_hat, route) + LOOKAHEAD, route)
     u = gain * (carrot - x_hat)
-    n = jnp.sqrt(jnp.sum(u**2) + 1e-30)
+    n = jnp.sqrt(u[0] * u[0] + u[1] * u[1] + 1e-30)
     return u * jnp.minimum(1.0, v_max / n)
 
 

@@ -206,7 +206,7 @@ def step(carry: Carry, key, world: World, tables: LipschitzTables, p: RunParams,
     improved = s_true > carry.s_best + st.deadlock_progress
     s_best = jnp.where(alive & improved, s_true, carry.s_best)
     t_best = jnp.where(alive & improved, t + 1, carry.t_best)
-    reached = jnp.linalg.norm(x_new - world.goal) < st.goal_tolerance
+    reached = safe_norm(x_new - world.goal) < st.goal_tolerance
     deadlocked = (t + 1 - t_best) > st.deadlock_steps
     status = carry.status | jnp.where(
         alive,
@@ -214,7 +214,7 @@ def step(carry: Carry, key, world: World, tables: LipschitzTables, p: RunParams,
         | _int(h_true < 0) * STATUS_COLLIDED | _int(~out["feasible"]) * STATUS_INFEASIBLE
         | _int(~finite) * STATUS_NONFINITE | _int(~out["covered"]) * STATUS_UNCOVERED, 0)
     done = carry.done | reached | deadlocked | ~finite
-    dist = jnp.linalg.norm(carry.x - out["x_hat"])
+    dist = safe_norm(carry.x - out["x_hat"])
     # P1 up to the rounding of the positions themselves (an error truncated exactly at eps
     # must not count as a violation in float32)
     p1_tol = 8 * jnp.finfo(dist.dtype).eps * (1.0 + jnp.max(jnp.abs(carry.x)))
