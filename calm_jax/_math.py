@@ -18,3 +18,10 @@ def safe_norm(v, axis=-1):
         x, y = jnp.moveaxis(v, axis, 0)
         return safe_sqrt(x * x + y * y)
     return safe_sqrt(jnp.sum(v**2, axis=axis))
+
+
+def value_at_min(key, value):
+    """``value[argmin(key)]`` along the last axis (exact ties: the smallest ``value``), by two
+    plain min-reductions: ``argmin`` is a slow serial reduce on CPU."""
+    at_min = key == jnp.min(key, axis=-1, keepdims=True)
+    return jnp.min(jnp.where(at_min, value, jnp.inf), axis=-1)

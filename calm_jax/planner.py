@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from calm_jax._math import value_at_min
+
 LOOKAHEAD = 1.0
 """Carrot distance along the route [m]."""
 
@@ -35,8 +37,7 @@ def route_progress(p, route):
     t = jnp.clip((rx * dx + ry * dy) / jnp.maximum(length**2, 1e-12), 0.0, 1.0)
     ex, ey = t * dx - rx, t * dy - ry
     dist2 = jnp.where(length > 1e-9, ex * ex + ey * ey, jnp.inf)
-    i = jnp.argmin(dist2)
-    return cum[i] + t[i] * length[i]
+    return value_at_min(dist2, cum[:-1] + t * length)
 
 
 def route_point(s, route):

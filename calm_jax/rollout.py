@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from calm_jax import supervisor as sup
-from calm_jax._math import safe_norm
+from calm_jax._math import safe_norm, value_at_min
 from calm_jax.barrier import barrier_terms
 from calm_jax.filter import safety_filter
 from calm_jax.lipschitz import LipschitzTables, envelope
@@ -171,7 +171,7 @@ def control(key, x, level, world: World, tables: LipschitzTables, p: RunParams, 
     u_nom = nominal_control(x_hat, world.route, v_max, p.gain)
     res = safety_filter(u_nom, G, c, v_max, b, mask=world.obstacle_mask, top_k=st.top_k)
     h_hat = jnp.min(robust_barrier(h, a, p.gamma))
-    margin = safety_margin(a, b, res.u)[jnp.argmin(h)]
+    margin = value_at_min(h, safety_margin(a, b, res.u))
     return dict(x_hat=x_hat, sigma_true=sigma_true, sigma_star=e_hat / perc.confidence,
                 eps=eps, beta=beta, v_max=v_max, level=level, u=res.u, u_nom=u_nom,
                 feasible=res.feasible, active=res.active, h_hat=h_hat, margin=margin,
