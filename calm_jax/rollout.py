@@ -69,6 +69,7 @@ class Static:
     goal_tolerance: float = 0.25
     record: bool = False
     early_exit: bool = True  # stop once a run is done (a while loop: not reverse-differentiable)
+    tile: int = 1024  # batches of several tiles run tile by tile (see batch_rollout)
 
 
 jax.tree_util.register_dataclass(
@@ -302,10 +303,28 @@ TRACES = {"batch_rollout": 0}
 @functools.cache
 def batch_rollout(st: Static):
     """jit(vmap(rollout)) over runs for one static signature (cached per Static); worlds and
-    tables (stacked over worlds) are shared by the batch."""
+    tables (stacked over worlds) are shared by the batch.
+
+    A batch of ``k > 1`` whole tiles of ``st.tile`` runs is scanned tile by tile (each tile
+    vmapped, and spread over the devices like the batch): its working set then stays in cache
+    (per robot-step, batch 8192 ran 25-35 % slower than 1024 untiled) and each tile stops as
+    soon as its own runs are done. Tile j holds runs j, j + k, j + 2k, ... Results do not
+    depend on the tiling."""
 
     def one(w, t, p):
         TRACES["batch_rollout"] += 1  # Python side effect: runs once per trace only
         return rollout(w, t, p, st)
 
-    return jax.jit(jax.vmap(one, in_axes=(None, None, 0)))
+    run = jax.vmap(one, in_axes=(None, None, 0))
+
+    def batched(w, t, p):
+        n = jax.tree.leaves(p)[0].shape[0]
+        k = n // st.tile
+        if k < 2 or n % st.tile:
+            return run(w, t, p)
+        tiles = jax.tree.map(lambda x: jnp.moveaxis(x.reshape((st.tile, k) + x.shape[1:]), 1, 0),
+                             p)
+        out = jax.lax.map(lambda q: run(w, t, q), tiles)
+        return jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1).reshape((n,) + x.shape[2:]), out)
+
+    return jax.jit(batched)

@@ -95,8 +95,9 @@ def test_gap_world_paper_result(gap_e1):
     assert 1 - c["r2"] / c["r0"] >= 0.5
 
 
-def test_early_exit_matches_the_full_horizon_scan():
-    """Stopping once every run is done changes no metric (a done run's state is frozen)."""
+def test_early_exit_and_tiling_match_the_full_horizon_scan():
+    """Stopping once every run is done changes no metric (a done run's state is frozen), nor
+    does running the batch tile by tile (here 2 tiles of 2 runs, each with its own exit)."""
     import dataclasses
 
     from calm_jax.rollout import batch_rollout
@@ -108,10 +109,12 @@ def test_early_exit_matches_the_full_horizon_scan():
     fast, _ = batch_rollout(g.static)(g.worlds, g.tables, params)
     full, _ = batch_rollout(dataclasses.replace(g.static, early_exit=False))(
         g.worlds, g.tables, params)
+    tiled, _ = batch_rollout(dataclasses.replace(g.static, tile=2))(g.worlds, g.tables, params)
     assert np.asarray(fast["deadlocked"]).any() and np.asarray(fast["reached_goal"]).any()
     for k in sweep.METRIC_KEYS + ("status", "soft_time", "soft_violation"):
-        a, b = np.asarray(fast[k]), np.asarray(full[k])
+        a, b, t = np.asarray(fast[k]), np.asarray(full[k]), np.asarray(tiled[k])
         if k.startswith("soft_"):
             assert np.allclose(a, b, rtol=1e-9), k
         else:
             assert np.array_equal(a, b, equal_nan=True), k
+        assert np.array_equal(a, t, equal_nan=True), k
