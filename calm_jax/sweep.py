@@ -241,13 +241,20 @@ def stack_params(params: list[RunParams]) -> RunParams:
     return shard_runs(jax.tree.map(lambda *xs: np.stack(xs), *params))
 
 
+MIN_RUNS_PER_DEVICE = 64
+"""Smaller batches stay on one device: splitting them gains little, and in float32 XLA's
+rounding can depend on the per-device batch shape (last-bit differences in a few metrics),
+so small sweeps stay bit-identical to one-run-at-a-time execution."""
+
+
 def shard_runs(tree):
     """Place a batched pytree on the local devices: its leading (run) axis split across a 1-D
-    ``Mesh`` when there are several devices and it divides evenly, else on the default device.
-    Worlds and tables stay replicated; jit then runs each device's runs where they live."""
+    ``Mesh`` when there are several devices, it divides evenly and each device gets at least
+    MIN_RUNS_PER_DEVICE runs, else on the default device. Worlds and tables stay replicated;
+    jit then runs each device's runs where they live."""
     devices = jax.local_devices()
     n = jax.tree.leaves(tree)[0].shape[0]
-    if len(devices) == 1 or n % len(devices):
+    if len(devices) == 1 or n % len(devices) or n < MIN_RUNS_PER_DEVICE * len(devices):
         return jax.tree.map(jnp.asarray, tree)
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 

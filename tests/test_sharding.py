@@ -1,18 +1,23 @@
-"""The batch axis sharded across several (host) devices gives the unsharded results."""
+"""The batch axis sharded across several (host) devices gives the unsharded results (up to the
+last bit of rounding: XLA's CPU code may contract a * b + c differently for another per-device
+batch shape; seen only in final_progress)."""
 
 import json
+import math
 import os
 import subprocess
 import sys
 
 SCRIPT = """
-import json, jax
+import json, jax, numpy as np
 jax.config.update("jax_enable_x64", True)
 from calm_jax import config as C, sweep
-cfgs = [C.replace(C.Config(), **{"robot.name": r, "seed": s, "sim.horizon": 1.0})
-        for r in ("r0", "r1", "r2") for s in range(4)]
+cfgs = [C.replace(C.Config(), **{"robot.name": r, "seed": s, "sim.horizon": 0.4})
+        for r in ("r0", "r1", "r2") for s in range(86)]  # 258 runs, padded to 512
 res = sweep.run_configs(cfgs)
-print(json.dumps({"devices": jax.local_device_count(), "metrics": [r.metrics for r in res]}))
+split = len(sweep.shard_runs(np.zeros(512)).sharding.device_set)
+print(json.dumps({"devices": jax.local_device_count(), "split": split,
+                  "metrics": [r.metrics for r in res]}))
 """
 
 
@@ -26,8 +31,14 @@ def _run(devices):
 
 def test_four_host_devices_match_one():
     one, four = _run(1), _run(4)
-    assert one["devices"] == 1 and four["devices"] == 4
-    assert four["metrics"] == one["metrics"]
+    assert one["devices"] == 1 and four["devices"] == 4 and four["split"] == 4
+    for a, b in zip(one["metrics"], four["metrics"], strict=True):
+        assert a.keys() == b.keys()
+        for k in a:
+            if isinstance(a[k], float):
+                assert math.isclose(a[k], b[k], rel_tol=1e-13), (k, a[k], b[k])
+            else:
+                assert a[k] == b[k], k
 
 
 def test_enable_host_devices_sets_xla_flags_once(monkeypatch):
