@@ -361,7 +361,8 @@ def enable_host_devices(n: int | None = None) -> int:
     ``off`` or 1 keeps one; rounded down to a power of two, which divides the sweeps' padded
     batch sizes), so :func:`shard_runs` spreads every batch over the cores: XLA's
     CPU backend runs most of a batch-1024 rollout on one thread otherwise (Gap, R2, 2 cores:
-    0.38 -> 0.64 M robot-steps/s). Results are identical (``tests/test_sharding.py``).
+    0.38 -> 0.64 M robot-steps/s). Results agree with one device up to last-bit rounding
+    (``tests/test_sharding.py``).
 
     It sets ``XLA_FLAGS``, so it must run before JAX's backend starts (the command-line tools
     call it first) and it leaves an ``XLA_FLAGS`` that already sets the count alone. Only the
@@ -371,6 +372,8 @@ def enable_host_devices(n: int | None = None) -> int:
     want = os.environ.get("CALM_JAX_HOST_DEVICES", "")
     if want == "off":
         return 1
+    if want and not want.isdigit():
+        raise ValueError(f"CALM_JAX_HOST_DEVICES = {want!r}: must be a positive integer or 'off'")
     n = n or (int(want) if want else (os.cpu_count() or 1))
     n = 1 << (max(n, 1).bit_length() - 1)
     flags = os.environ.get("XLA_FLAGS", "")

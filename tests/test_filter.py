@@ -210,7 +210,7 @@ def test_half_planes_match_quadprog():
         f"{worst_slack:.2e}, {n_robust} robust flags, {len(disagree)} disagreements"
     )
     assert n_compared > N_INSTANCES // 3
-    assert worst_du <= 1e-6
+    assert worst_du <= 1e-9  # exact closed forms (measured 7.7e-15)
     assert worst_slack >= -1e-9
     assert not disagree
 
@@ -227,7 +227,7 @@ def test_cones_match_clarabel():
         f"{worst_slack:.2e}, {n_robust} robust flags, {len(disagree)} disagreements"
     )
     assert n_compared > N_INSTANCES // 3
-    assert worst_gap <= 1e-5
+    assert worst_gap <= 1e-8  # clarabel solves to 1e-11 (measured 3.1e-11)
     assert worst_slack >= -1e-9
     assert not disagree
 

@@ -8,6 +8,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 SCRIPT = """
 import json, jax, numpy as np
 jax.config.update("jax_enable_x64", True)
@@ -53,3 +55,6 @@ def test_enable_host_devices_sets_xla_flags_once(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "")
     monkeypatch.setenv("CALM_JAX_HOST_DEVICES", "off")
     assert sweep.enable_host_devices() == 1 and os.environ["XLA_FLAGS"] == ""
+    monkeypatch.setenv("CALM_JAX_HOST_DEVICES", "many")
+    with pytest.raises(ValueError, match="CALM_JAX_HOST_DEVICES = 'many'"):
+        sweep.enable_host_devices()
