@@ -10,13 +10,19 @@ def safe_sqrt(x):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
 
 
+def norm2(x, y):
+    """``sqrt(x^2 + y^2)`` of components with a zero (not NaN) gradient at the origin. (Not
+    ``hypot``: our vectors are velocities, positions and normalised rows, far from overflow, and
+    ``hypot`` costs several times more.)"""
+    return safe_sqrt(x * x + y * y)
+
+
 def safe_norm(v, axis=-1):
     """Euclidean norm along ``axis`` with a zero (not NaN) gradient at v = 0. A size-2 axis
     (every 2-D vector here) is summed as two components: a reduction over it is a slow
     library call on CPU."""
     if v.shape[axis] == 2:
-        x, y = jnp.moveaxis(v, axis, 0)
-        return safe_sqrt(x * x + y * y)
+        return norm2(*jnp.moveaxis(v, axis, 0))
     return safe_sqrt(jnp.sum(v**2, axis=axis))
 
 

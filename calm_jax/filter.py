@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from calm_jax._math import safe_sqrt
+from calm_jax._math import norm2, safe_norm, safe_sqrt
 
 PROJECTION_STEPS = 16
 """Newton steps for the multiplier of each single-row projection of ``u_nom``."""
@@ -85,21 +85,9 @@ class _Rows(NamedTuple):
 # NaN-safe primitives (finite values and finite derivatives everywhere).
 
 
-def _safe_norm2(x, y):
-    """``sqrt(x^2 + y^2)`` with a zero (not NaN) derivative at the origin. (Not ``hypot``:
-    rows are normalised and inputs are velocities, far from overflow, and ``hypot`` costs
-    several times more.)"""
-    return safe_sqrt(x * x + y * y)
-
-
 def _safe_div(num, den, ok):
     """``num / den`` where ``ok``, else 0 (no inf/NaN in values or gradients)."""
     return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
-
-
-def _norm(u):
-    """``||u||`` of a ``(2,)`` vector."""
-    return _safe_norm2(u[0], u[1])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -110,7 +98,7 @@ def constraint_slack(u, G, c, b=None):
     """Slack ``G u - b ||u|| - c`` of every row: ``u`` ``(2,)``, ``G`` ``(K, 2)`` -> ``(K,)``."""
     u, G, c = jnp.asarray(u), jnp.asarray(G), jnp.asarray(c)
     b = jnp.zeros_like(c) if b is None else jnp.asarray(b)
-    return G[:, 0] * u[0] + G[:, 1] * u[1] - b * _norm(u) - c
+    return G[:, 0] * u[0] + G[:, 1] * u[1] - b * safe_norm(u) - c
 
 
 # ---------------------------------------------------------------------------------------------
@@ -121,7 +109,7 @@ def _normalise(gx, gy, c, b):
     scale = jnp.maximum(jnp.maximum(jnp.abs(gx), jnp.abs(gy)), jnp.maximum(jnp.abs(c), jnp.abs(b)))
     scale = jnp.where(scale > 0, scale, 1.0)
     gx, gy = gx / scale, gy / scale
-    return _Rows(gx, gy, c / scale, b / scale, scale, _safe_norm2(gx, gy))
+    return _Rows(gx, gy, c / scale, b / scale, scale, norm2(gx, gy))
 
 
 def _vertex(i, j, sign):
@@ -138,7 +126,7 @@ def _vertex(i, j, sign):
     (gxi, gyi, ci, bi), (gxj, gyj, cj, bj) = i, j
     ax, ay = ci * gxj - cj * gxi, ci * gyj - cj * gyi
     d = ci * bj - cj * bi
-    norm_a = _safe_norm2(ax, ay)
+    norm_a = norm2(ax, ay)
     has_line = norm_a > 0
     ax, ay = _safe_div(ax, norm_a, has_line), _safe_div(ay, norm_a, has_line)
     t = _safe_div(d, norm_a, has_line)
@@ -178,7 +166,7 @@ def _shrink_path(mu, row, ux, uy):
     non-decreasing in ``mu``).
     """
     wx, wy = ux + mu * row.gx, uy + mu * row.gy
-    norm_w = _safe_norm2(wx, wy)
+    norm_w = norm2(wx, wy)
     nz = norm_w > 0
     along = _safe_div(row.gx * wx + row.gy * wy, norm_w, nz)  # G . w / |w|
     radius = jnp.maximum(norm_w - mu * row.b, 0.0)  # ||u(mu)||
@@ -232,7 +220,7 @@ def _evaluate(cx, cy, rows, u_nom, v, rtol, offset, n_bits):
     the whole evaluation one vectorised reduction: an argmin, a second consumer of the
     candidates or a reduction over a short row axis each cost several times more on CPU."""
     cx, cy = jnp.clip(cx, -v, v), jnp.clip(cy, -v, v)
-    n = _safe_norm2(cx, cy)
+    n = norm2(cx, cy)
     feasible = jnp.ones(cx.shape, bool)
     violation = jnp.zeros_like(cx)
     for k in range(rows.c.shape[0]):
@@ -392,11 +380,11 @@ def safety_filter(
 
     # Truthful flags: every unmasked row (pruned or not) against the returned u.
     slack = constraint_slack(u, G_live, c_live, b_live)
-    norm_u = _norm(u)
-    g_norm = _safe_norm2(G_live[:, 0], G_live[:, 1])
+    norm_u = safe_norm(u)
+    g_norm = norm2(G_live[:, 0], G_live[:, 1])
     tol = rtol * (1.0 + jnp.abs(c_live) + (g_norm + jnp.abs(b_live)) * norm_u)
     feasible = jnp.all(slack >= -tol)
     violation = jnp.where(feasible, 0.0, jnp.max(jnp.maximum(-slack, 0.0), initial=0.0))
     step_tol = max(1e-9, 100.0 * float(jnp.finfo(dtype).eps))
-    active = _norm(u - u_nom) > step_tol * (1.0 + _norm(u_nom))
+    active = safe_norm(u - u_nom) > step_tol * (1.0 + safe_norm(u_nom))
     return FilterResult(u, feasible, violation.astype(dtype), active)

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from calm_jax._math import safe_norm
+from calm_jax._math import norm2, safe_norm
 from calm_jax.barrier import circle_barrier, lie_derivatives
 from calm_jax.world import World
 
@@ -68,9 +68,9 @@ def pair_slopes(z1, z2, center, radius, radius_b):
     (h1, f1, g1), (h2, f2, g2) = (
         lie_derivatives(lambda p: circle_barrier(p, center, radius), z) for z in (z1, z2))
     dx, dy = z1[0] - z2[0], z1[1] - z2[1]
-    dist = jnp.sqrt(dx * dx + dy * dy)
+    dist = norm2(dx, dy)
     gx, gy = g1[0] - g2[0], g1[1] - g2[1]
-    diff = jnp.stack([jnp.abs(f1 - f2), jnp.sqrt(gx * gx + gy * gy), jnp.abs(h1 - h2)])
+    diff = jnp.stack([jnp.abs(f1 - f2), norm2(gx, gy), jnp.abs(h1 - h2)])
     return jnp.where(dist > 1e-9, diff / jnp.maximum(dist, 1e-9), 0.0)
 
 

@@ -307,7 +307,7 @@ def batch_rollout(st: Static):
 
     A batch of ``k > 1`` whole tiles of ``st.tile`` runs is scanned tile by tile (each tile
     vmapped, and spread over the devices like the batch): its working set then stays in cache
-    (per robot-step, batch 8192 ran 25-35 % slower than 1024 untiled) and each tile stops as
+    (untiled, batch 8192 ran up to 36 % slower per robot-step than 1024) and each tile stops as
     soon as its own runs are done. Tile j holds runs j, j + k, j + 2k, ... Results do not
     depend on the tiling."""
 

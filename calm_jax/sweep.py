@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -342,8 +343,6 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     """Turn on JAX's persistent compilation cache (``$CALM_JAX_CACHE`` or
     ``~/.cache/calm_jax/xla``; ``CALM_JAX_CACHE=off`` disables it), so a second process with
     the same shapes loads compiled rollouts instead of recompiling; -> the folder or None."""
-    import os
-
     path = path or os.environ.get("CALM_JAX_CACHE") or os.path.expanduser("~/.cache/calm_jax/xla")
     if path == "off":
         return None
@@ -367,8 +366,6 @@ def enable_host_devices(n: int | None = None) -> int:
     It sets ``XLA_FLAGS``, so it must run before JAX's backend starts (the command-line tools
     call it first) and it leaves an ``XLA_FLAGS`` that already sets the count alone. Only the
     CPU platform is split; GPU runs are unaffected. -> the device count requested."""
-    import os
-
     want = os.environ.get("CALM_JAX_HOST_DEVICES", "")
     if want == "off":
         return 1
