@@ -78,7 +78,7 @@ class SupervisorConf:
 class SimConf:
     horizon: float = 60.0  # [s]
     dt: float = 0.02  # [s] (50 Hz)
-    top_k: int = 4  # obstacles entering the filter's candidate enumeration
+    working_set: int = 4  # rows per round of the filter's exact working-set solve (>= 3)
     deadlock_time: float = 5.0  # no route progress of deadlock_progress for this long [s]
     deadlock_progress: float = 0.25  # [m]
     goal_tolerance: float = 0.25  # [m]
@@ -283,8 +283,8 @@ def validate(cfg: Config) -> Config:
         _check(p, lambda: num(sim.deadlock_time, 0, math.inf)
                and 1 <= round(sim.deadlock_time / sim.dt) <= 10**6, "sim.deadlock_time",
                sim.deadlock_time, f"must be finite and 1 to 10^6 steps of sim.dt = {sim.dt!r}")
-    _check(p, integer(sim.top_k, 1, 4096), "sim.top_k", sim.top_k,
-           "must be an integer in [1, 4096]")
+    _check(p, integer(sim.working_set, 3, 4096), "sim.working_set", sim.working_set,
+           "must be an integer in [3, 4096]")
     _check(p, num(sim.deadlock_progress, 0, 1e3, lo_open=False), "sim.deadlock_progress",
            sim.deadlock_progress, "must be finite and in [0, 1e3] m")
     _check(p, pos(sim.goal_tolerance, 1e3), "sim.goal_tolerance", sim.goal_tolerance,

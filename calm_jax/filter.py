@@ -1,4 +1,5 @@
-"""The MR-CBF safety filter: a 2-D second-order-cone QP solved exactly by KKT enumeration.
+"""The MR-CBF safety filter: a 2-D second-order-cone QP solved exactly by KKT enumeration on
+a working set of rows.
 
 Problem (DESIGN.md section 4)::
 
@@ -23,17 +24,37 @@ optimum is one of these closed-form candidates (the active set of each in bracke
    ``e``, each with one ``rho`` [two rows].
 
 Pairs of box faces are not needed: if only faces are active the optimum is candidate 1. Each
-candidate is clipped into the box and checked by direct evaluation of its slacks; the result is
-the cheapest candidate that satisfies every row up to a rounding-level tolerance. No angle, no
-search: a solve costs O(top_k^2) closed forms and O(top_k^3) slack evaluations.
+candidate is clipped into the box and checked by direct evaluation of its slacks; the cheapest
+one that satisfies every row up to a rounding-level tolerance wins.
+
+**Working set (exact pruning).** Enumerating all K rows costs O(K^2) candidates times O(K)
+slack evaluations. The problem restricted to a subset W of the rows is a relaxation of the full
+one, so its optimum is the full optimum exactly when it satisfies every row. The filter
+therefore solves on ``working_set`` rows (first: the rows most violated at ``clip(u_nom)``),
+checks all K rows at the result (O(K)), and, while some row is violated, swaps the most
+violated rows in for rows that are inactive at the current solution (the two tightest rows of
+W stay: at most two are active at a 2-D optimum). The dropped rows were inactive, so the new
+relaxation's optimum costs strictly more than the old one: no working set repeats, and the loop
+ends at the full optimum (a ``lax.while_loop``; under ``vmap`` a batch runs as many rounds as
+its slowest instance needs, usually one). If the relaxation itself is infeasible, so is the
+full problem.
+
+**Infeasible problems** return the exact minimiser of the worst raw violation
+``max_k (c_k - G_k . u + b_k ||u||)`` over the box (DESIGN section 4), again on a working set
+with the same relaxation argument. Its epigraph is convex in ``(u, t)``, so the minimiser has at
+most three active pieces among rows and box faces, and the candidates are closed forms too:
+the box corners, ``u = 0``, one row's minimum along a box face, two rows equal on a face, two
+rows equal where their gradients balance (a quadratic in the weight), and three rows equal.
 
 Derivatives (``jax.grad`` through the result) are those of the winning closed form (for a
-projection, the implicit-function derivative of its multiplier). At an infeasible problem the
-least-violating candidate is returned; it has no meaningful derivative (it is finite).
+projection, the implicit-function derivative of its multiplier); the working-set rounds run on
+stop-gradient copies. At an infeasible problem the returned input has no derivative (it is
+finite).
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import NamedTuple
 
@@ -45,6 +66,13 @@ from calm_jax._math import norm2, safe_norm, safe_sqrt
 
 PROJECTION_STEPS = 16
 """Newton steps for the multiplier of each single-row projection of ``u_nom``."""
+WORKING_SET = 4
+"""Rows per working set (the rollout's ``sim.working_set``)."""
+MAX_ROUNDS = 16
+"""Working-set rounds per phase (QP, then min-max violation) before the loop gives up; never
+reached on the test and study instances (a result that did is flagged ``converged = False``)."""
+MINMAX_EXTRA = 1
+"""Extra rows in the min-max working set (at most three pieces are active there, not two)."""
 NORM_BOUNDS = ("exact", "conservative")
 
 _SQRT2 = math.sqrt(2.0)
@@ -60,12 +88,17 @@ class FilterResult(NamedTuple):
         (up to a relative tolerance of 1e-10 in float64, 1e-6 in float32).
     violation: ``()`` max over unmasked rows of ``max(0, c_k - G_k u + b_k ||u||)``; 0 if feasible.
     active: ``()`` bool, True iff the filter intervened (``u`` differs from ``u_nom``).
+    converged: ``()`` bool, True iff the working-set loop certified its result (the optimum, or
+        the minimiser of the worst violation) within ``max_rounds``.
+    rounds: ``()`` int32, working-set rounds run (0 when ``clip(u_nom)`` is feasible).
     """
 
     u: jax.Array
     feasible: jax.Array
     violation: jax.Array
     active: jax.Array
+    converged: jax.Array
+    rounds: jax.Array
 
 
 class _Rows(NamedTuple):
@@ -207,50 +240,62 @@ def _projection(mu, row, ux, uy):
     return _shrink_path(mu, row, ux, uy)[0]
 
 
-def _evaluate(cx, cy, rows, u_nom, v, rtol, offset, n_bits):
-    """Clip candidates ``(...)`` into the box, check them against every row, rank them;
+def _flat_index(shape, dtype, offset):
+    """``offset`` + the C-order flat index of every element of an array of ``shape``."""
+    index = jnp.asarray(offset, dtype)
+    for axis, stride in enumerate(np.cumprod((1,) + shape[:0:-1])[::-1]):
+        index = index + int(stride) * jax.lax.broadcasted_iota(dtype, shape, axis)
+    return index
+
+
+def _evaluate(cx, cy, rows, u_nom, v, rtol, offset, n_bits, minmax):
+    """Clip candidates ``(...)`` into the box, check them against ``rows``, rank them;
     -> the smallest ``packed`` rank (an integer scalar).
 
     Rank: the cost ``||u - u_nom||^2`` if feasible, else ``worst + violation`` with ``worst``
     above every cost in the box, so the smallest picks the cheapest feasible candidate, or the
-    least violating one when none is. The rank's bits (non-negative floats order like their
-    bit patterns) keep the candidate's index ``offset + flat index`` in their low ``n_bits``:
-    ONE integer min finds the winner (ranks closer than a relative 2^(n_bits - mantissa bits)
-    tie, lowest index first; flat index in C order). This, and the unrolled rows loop, keep
-    the whole evaluation one vectorised reduction: an argmin, a second consumer of the
-    candidates or a reduction over a short row axis each cost several times more on CPU."""
+    least violating one when none is; with ``minmax`` the raw worst violation itself (0 where
+    feasible). The rank's bits (non-negative floats order like their bit patterns) keep the
+    candidate's index ``offset + flat index`` in their low ``n_bits``: ONE integer min finds
+    the winner (ranks closer than a relative 2^(n_bits - mantissa bits) tie, lowest index
+    first). This, and the unrolled rows loop, keep the whole evaluation one vectorised
+    reduction: an argmin, a second consumer of the candidates or a reduction over a short row
+    axis each cost several times more on CPU."""
     cx, cy = jnp.clip(cx, -v, v), jnp.clip(cy, -v, v)
     n = norm2(cx, cy)
     feasible = jnp.ones(cx.shape, bool)
-    violation = jnp.zeros_like(cx)
+    violation = jnp.full(cx.shape, -jnp.inf if minmax else 0.0, cx.dtype)
     for k in range(rows.c.shape[0]):
         slack = cx * rows.gx[k] + cy * rows.gy[k] - n * rows.b[k] - rows.c[k]
         tol = 0.5 * rtol * (1.0 / rows.scale[k] + jnp.abs(rows.c[k])
                             + (rows.g_norm[k] + rows.b[k]) * n)
         feasible = feasible & (slack >= -tol)
         violation = jnp.maximum(violation, -slack * rows.scale[k])
-    worst = 1.0 + (jnp.abs(u_nom[0]) + jnp.abs(u_nom[1]) + 2.0 * v) ** 2
-    cost = (cx - u_nom[0]) ** 2 + (cy - u_nom[1]) ** 2
-    rank = jnp.where(feasible, cost, worst + violation)
+    if minmax:
+        rank = violation
+    else:
+        worst = 1.0 + (jnp.abs(u_nom[0]) + jnp.abs(u_nom[1]) + 2.0 * v) ** 2
+        cost = (cx - u_nom[0]) ** 2 + (cy - u_nom[1]) ** 2
+        rank = jnp.where(feasible, cost, worst + violation)
     bits = jax.lax.bitcast_convert_type(rank, _INT[rank.dtype.itemsize])
-    index = jnp.asarray(offset, bits.dtype)
-    for axis, stride in enumerate(np.cumprod((1,) + cx.shape[:0:-1])[::-1]):
-        index = index + int(stride) * jax.lax.broadcasted_iota(bits.dtype, cx.shape, axis)
+    bits = jnp.where(bits < 0, bits ^ jnp.iinfo(bits.dtype).max, bits)  # signed floats in order
     # (no ravel: a reshape of the candidates splits the fusion and costs several times more)
-    return jnp.min(((bits >> n_bits) << n_bits) | index)
+    return jnp.min(((bits >> n_bits) << n_bits) | _flat_index(cx.shape, bits.dtype, offset))
 
 
 _INT = {4: jnp.int32, 8: jnp.int64}
 
 
-def _check_static(top_k, norm_bound, projection_steps):
-    if norm_bound not in NORM_BOUNDS:
-        raise ValueError(f"norm_bound must be one of {NORM_BOUNDS}, got {norm_bound!r}")
-    if top_k is not None and (isinstance(top_k, bool) or not isinstance(top_k, int) or top_k < 1):
-        raise ValueError(f"top_k must be None or a positive int, got {top_k!r}")
-    if (isinstance(projection_steps, bool) or not isinstance(projection_steps, int)
-            or projection_steps < 1):
-        raise ValueError(f"projection_steps must be an int >= 1, got {projection_steps!r}")
+def _select(groups, rows, u_nom, v, rtol, minmax):
+    """The winning candidate of ``groups`` (a list of ``(cx, cy)`` arrays) against ``rows``;
+    -> ``(group, index)`` int32 scalars (index: C-order flat index within its group)."""
+    offsets = np.cumsum([0] + [g[0].size for g in groups])
+    n_bits = int(offsets[-1] - 1).bit_length()
+    packed = jnp.min(jnp.stack([_evaluate(cx, cy, rows, u_nom, v, rtol, int(o), n_bits, minmax)
+                                for (cx, cy), o in zip(groups, offsets, strict=False)]))
+    flat = (packed & ((1 << n_bits) - 1)).astype(jnp.int32)
+    group = jnp.sum(flat >= offsets[1:-1]).astype(jnp.int32)
+    return group, flat - jnp.asarray(offsets[:-1], jnp.int32)[group]
 
 
 def _pick(x, i):
@@ -259,34 +304,37 @@ def _pick(x, i):
     return jnp.sum(jnp.where(jnp.arange(x.shape[0]) == i, x, 0.0))
 
 
-def _solve(rows, with_box, u_nom, v, rtol, projection_steps):
-    """Candidates 1-4 on the kept ``rows`` (``with_box``: the same plus the 4 box faces);
-    -> the selected ``u (2,)``.
+def _take_rows(rows, W):
+    """Rows ``W`` (``(k,)`` int) of ``rows`` (fields ``(K,)``) by one-hot sums (no gather)."""
+    hot = W[:, None] == jnp.arange(rows.c.shape[0])[None, :]
+    return _Rows(*(jnp.sum(jnp.where(hot, x[None, :], 0.0), 1) for x in rows))
 
-    The search runs on stop-gradient copies; the winner is then recomputed from its closed
-    form on the live inputs, so derivatives are those of the winning closed form."""
-    f_rows, f_box, f_u, f_v = jax.lax.stop_gradient((rows, with_box, u_nom, v))
+
+def _with_box(rows, box):
+    return _Rows(*(jnp.concatenate([x, y]) for x, y in zip(rows, box, strict=True)))
+
+
+# ---------------------------------------------------------------------------------------------
+# The QP on a working set.
+
+
+def _qp_candidates(rows, with_box, ux, uy, projection_steps):
+    """Candidates 1-4 on ``rows`` (k) -> (groups, multipliers ``(k,)``)."""
+    mu = _multipliers(rows, ux, uy, projection_steps)
+    px, py = _shrink_path(mu, rows, ux, uy)[0]
+    vx, vy, valid = _vertices(with_box, rows.c.shape[0])
+    return [(jnp.stack([ux, 0.0 * ux]), jnp.stack([uy, 0.0 * uy])),  # clip(u_nom), u = 0
+            (px, py),
+            (jnp.where(valid, vx, 0.0), jnp.where(valid, vy, 0.0))], mu  # invalid: u = 0
+
+
+def _qp_point(group, index, rows, with_box, u_nom, v, mu_k):
+    """The closed form of QP candidate ``(group, index)`` on ``rows`` (k), clipped into the
+    box; ``mu_k`` is the multiplier of the projection row ``min(index, k - 1)``."""
     n_cone = rows.c.shape[0]
-    mu = _multipliers(f_rows, f_u[0], f_u[1], projection_steps)
-    px, py = _shrink_path(mu, f_rows, f_u[0], f_u[1])[0]
-    vx, vy, valid = _vertices(f_box, n_cone)
-    groups = [(jnp.stack([f_u[0], 0.0]), jnp.stack([f_u[1], 0.0])),  # clip(u_nom), u = 0
-              (px, py),
-              (jnp.where(valid, vx, 0.0), jnp.where(valid, vy, 0.0))]  # invalid: u = 0
-    sizes = [g[0].size for g in groups]
-    offsets = np.cumsum([0] + sizes)
-    n_bits = int(offsets[-1] - 1).bit_length()
-    packed = jnp.min(jnp.stack([_evaluate(cx, cy, f_rows, f_u, f_v, rtol, int(o), n_bits)
-                                for (cx, cy), o in zip(groups, offsets, strict=False)]))
-    flat = (packed & ((1 << n_bits) - 1)).astype(jnp.int32)
-    group = jnp.sum(flat >= offsets[1:-1])
-    index = flat - jnp.asarray(offsets[:-1], jnp.int32)[group]
-
-    # The winner's closed form on the live inputs.
     u_box = jnp.clip(u_nom, -v, v)
-    k = jnp.minimum(index, n_cone - 1)
-    row = _Rows(*(_pick(x, k) for x in rows))
-    u_proj = jnp.stack(_projection(_pick(mu, k), row, u_nom[0], u_nom[1]))
+    row = _Rows(*(_pick(x, jnp.minimum(index, n_cone - 1)) for x in rows))
+    u_proj = jnp.stack(_projection(mu_k, row, u_nom[0], u_nom[1]))
     width = n_cone + 4
     root, i, j = index // (n_cone * width), (index // width) % n_cone, index % width
     fields = (with_box.gx, with_box.gy, with_box.c, with_box.b)
@@ -296,6 +344,212 @@ def _solve(rows, with_box, u_nom, v, rtol, projection_steps):
     u = jnp.where(group == 0, jnp.where(index == 0, u_box, 0.0),
                   jnp.where(group == 1, u_proj, u_vertex))
     return jnp.clip(u, -v, v)
+
+
+# ---------------------------------------------------------------------------------------------
+# The minimiser of the worst violation on a working set (infeasible problems).
+
+
+def _quadratic_roots(qa, qb, qc):
+    """Both real roots of ``qa x^2 + qb x + qc = 0`` (the stable form; one root when
+    ``qa = 0``) -> ``(roots (2, ...), valid (2, ...))``."""
+    disc = qb * qb - 4.0 * qa * qc
+    q = -0.5 * (qb + jnp.where(qb >= 0, 1.0, -1.0) * safe_sqrt(disc))
+    real = disc >= 0
+    return (jnp.stack([_safe_div(q, qa, qa != 0), _safe_div(qc, q, q != 0)]),
+            jnp.stack([real & (qa != 0), real & (q != 0)]))
+
+
+def _combinations(fields, r):
+    """Every ``r``-combination ``i < j < ...`` of the rows of ``fields`` (a tuple of ``(k,)``
+    arrays), built from static slices (no gather) -> ``r`` tuples of ``(C(k, r),)`` arrays."""
+    k = fields[0].shape[0]
+    parts = [[] for _ in range(r)]
+    for prefix in itertools.combinations(range(k), r - 1):
+        n = k - prefix[-1] - 1
+        if n <= 0:
+            continue
+        for pos, i in enumerate(prefix):
+            parts[pos].append(tuple(jnp.broadcast_to(x[i], (n,)) for x in fields))
+        parts[r - 1].append(tuple(x[prefix[-1] + 1:] for x in fields))
+    return [tuple(jnp.concatenate(col) for col in zip(*p, strict=True)) for p in parts]
+
+
+def _minmax_candidates(m, v):
+    """Candidates for ``min_u max_k f_k(u)`` over the box, ``f_k = c_k - G_k . u + b_k ||u||``,
+    on rows ``m = (gx, gy, c, b)`` (each ``(k,)``, one common scale); -> list of ``(cx, cy)``.
+
+    In the epigraph ``(u, t)`` at most three pieces are active (rows or box faces), so the
+    minimiser is one of: a corner or ``u = 0``; one row's minimum along a face (where
+    ``b > |G_other|``, ``u_other = v G_other / sqrt(b^2 - G_other^2)``); two rows equal on a
+    face (the difference row's boundary met by the face, :func:`_vertex`); two rows equal where
+    ``w (lam) = lam G_i + (1 - lam) G_j`` has norm ``lam b_i + (1 - lam) b_j`` (their gradients
+    balance: ``u`` along ``w``); three rows equal (two difference rows' boundaries)."""
+    gx, gy, c, b = m
+    k = c.shape[0]
+    zero = jnp.zeros_like(v)
+    corners = (jnp.stack([v, v, -v, -v, zero]), jnp.stack([v, -v, v, -v, zero]))
+
+    def along_face(g_other):
+        d = b * b - g_other * g_other
+        return jnp.where(d > 0, v * g_other / safe_sqrt(jnp.where(d > 0, d, 1.0)), 0.0)
+
+    y_on_x, x_on_y = along_face(gy), along_face(gx)  # (k,)
+    vk = jnp.broadcast_to(v, (k,))
+    one_row = (jnp.stack([vk, -vk, x_on_y, x_on_y]), jnp.stack([y_on_x, y_on_x, vk, -vk]))
+
+    def minus(p, q):
+        return tuple(x - y for x, y in zip(p, q, strict=True))
+
+    cands = [corners, one_row]
+    if k >= 2:
+        ri, rj = _combinations(m, 2)
+        d = minus(ri, rj)  # row i minus row j: its boundary is where f_i = f_j, (P,)
+        faces = (jnp.asarray(_BOX_G[:, 0], v.dtype), jnp.asarray(_BOX_G[:, 1], v.dtype),
+                 -jnp.broadcast_to(v, (4,)), jnp.zeros((4,), v.dtype))
+        fx, fy, ok = _vertex(tuple(x[None, :, None] for x in d),
+                             tuple(x[None, None, :] for x in faces), _SIGNS[:, None, None])
+        cands.append((jnp.where(ok, fx, 0.0), jnp.where(ok, fy, 0.0)))
+
+        dgx, dgy, dc, db = (x[None] for x in d)  # (1, P): the roots' axis comes first
+        gxj, gyj, _, bj = (x[None] for x in rj)
+        lam, ok = _quadratic_roots(dgx * dgx + dgy * dgy - db * db,
+                                   2.0 * (gxj * dgx + gyj * dgy - bj * db),
+                                   gxj * gxj + gyj * gyj - bj * bj)
+        lam, ok = lam[:, 0], ok[:, 0]  # (2, P)
+        wx, wy, beta = gxj + lam * dgx, gyj + lam * dgy, bj + lam * db
+        nw = norm2(wx, wy)
+        ex, ey = _safe_div(wx, nw, nw > 0), _safe_div(wy, nw, nw > 0)
+        q = dgx * ex + dgy * ey - db
+        rho = _safe_div(dc, q, q != 0)
+        ok = ok & (lam >= 0) & (lam <= 1) & (beta > 0) & (nw > 0) & (q != 0) & (rho >= 0)
+        cands.append((jnp.where(ok, rho * ex, 0.0), jnp.where(ok, rho * ey, 0.0)))
+    if k >= 3:
+        ti, tj, tl = _combinations(m, 3)
+        tx, ty, ok = _vertex(tuple(x[None] for x in minus(ti, tj)),
+                             tuple(x[None] for x in minus(ti, tl)), _SIGNS[:, None])
+        cands.append((jnp.where(ok, tx, 0.0), jnp.where(ok, ty, 0.0)))
+    return cands
+
+
+def _take_candidate(groups, group, index):
+    """``(cx, cy)`` of candidate ``(group, index)`` by one-hot sums -> ``(2,)``."""
+    u = [0.0, 0.0]
+    for g, (cx, cy) in enumerate(groups):
+        hot = (group == g) & (_flat_index(cx.shape, jnp.int32, 0) == index)
+        u = [u[0] + jnp.sum(jnp.where(hot, cx, 0.0)), u[1] + jnp.sum(jnp.where(hot, cy, 0.0))]
+    return jnp.stack(u)
+
+
+# ---------------------------------------------------------------------------------------------
+# Working-set rounds.
+
+
+class _Round(NamedTuple):
+    """Loop state of one working-set phase (all stop-gradient)."""
+
+    W: jax.Array  # (k,) int32 rows in the working set
+    group: jax.Array  # () winner of the last round (QP phase: for the live recomputation)
+    index: jax.Array
+    u: jax.Array  # (2,) QP: the last round's solution; min-max: the least violating one so far
+    worst: jax.Array  # () min-max: the worst raw violation of every row at u
+    done: jax.Array  # () the phase has concluded (certified, or the relaxation is infeasible)
+    certified: jax.Array  # () its result is exact for ALL rows
+    rounds: jax.Array  # () int32
+
+
+def _norm_slack(rows, u, rtol):
+    """Normalised slack of every row at ``u`` and its tolerance (the final flag's, in
+    normalised units) -> ``(slack (K,), tol (K,))``."""
+    n = norm2(u[0], u[1])
+    slack = rows.gx * u[0] + rows.gy * u[1] - rows.b * n - rows.c
+    return slack, rtol * (1.0 / rows.scale + jnp.abs(rows.c) + (rows.g_norm + rows.b) * n)
+
+
+def _swap(W, badness, violated, n_keep):
+    """Next working set: the ``n_keep`` rows of ``W`` with the largest ``badness`` stay, the
+    most violated rows come in, other rows of ``W`` fill what is left; -> ``(k,)`` int32."""
+    K, k = badness.shape[0], W.shape[0]
+    hot = W[:, None] == jnp.arange(K)[None, :]
+    bad_w = jnp.sum(jnp.where(hot, badness[None, :], 0.0), 1)
+    slot = np.arange(k)
+    ahead = (bad_w[None, :] > bad_w[:, None]) | ((bad_w[None, :] == bad_w[:, None])
+                                                  & (slot[None, :] < slot[:, None]))
+    slot_key = jnp.where(jnp.sum(ahead, 1) < n_keep, 4.0, 1.0)
+    pos = jnp.maximum(badness, 0.0)
+    key = jnp.where(violated, 2.0 + pos / (1.0 + pos), 0.0)
+    key = jnp.maximum(key, jnp.max(jnp.where(hot, slot_key[:, None], 0.0), 0))
+    return jax.lax.top_k(key, k)[1].astype(jnp.int32)
+
+
+def _qp_rounds(rows, box, u_nom, v, W0, box_ok, rtol, projection_steps, max_rounds):
+    """Working-set rounds of the QP on stop-gradient ``rows`` (K) from ``W0`` -> :class:`_Round`
+    (``certified``: the optimum of all rows; done and not certified: the relaxation on ``W``
+    is infeasible, hence so is the full problem)."""
+
+    def one(s):
+        rw = _take_rows(rows, s.W)
+        wb = _with_box(rw, box)
+        groups, mu = _qp_candidates(rw, wb, u_nom[0], u_nom[1], projection_steps)
+        group, index = _select(groups, rw, u_nom, v, rtol, minmax=False)
+        mu_k = _pick(mu, jnp.minimum(index, rw.c.shape[0] - 1))
+        u = _qp_point(group, index, rw, wb, u_nom, v, mu_k)
+        slack, tol = _norm_slack(rows, u, rtol)
+        violated = slack < -tol
+        in_w = jnp.any(s.W[:, None] == jnp.arange(rows.c.shape[0])[None, :], 0)
+        optimal = ~jnp.any(violated)
+        done = optimal | jnp.any(violated & in_w)
+        W = jnp.where(done, s.W, _swap(s.W, -slack, violated, 2))
+        return _Round(W, group, index, u, s.worst, done, optimal, s.rounds + 1)
+
+    init = _Round(W0, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.clip(u_nom, -v, v),
+                  jnp.zeros((), u_nom.dtype), box_ok, box_ok, jnp.zeros((), jnp.int32))
+    return jax.lax.while_loop(lambda s: ~s.done & (s.rounds < max_rounds), one, init)
+
+
+def _minmax_rounds(rows, u0, v, W0, skip, rtol, max_rounds):
+    """Working-set rounds of ``min_u max_k`` raw violation over the box on stop-gradient
+    ``rows`` (K) from ``W0`` and the point ``u0`` -> :class:`_Round` (``certified``: the
+    minimiser for all rows). ``skip``: nothing to do (the QP phase was certified)."""
+    K = rows.c.shape[0]
+    f_u = jnp.zeros((2,), u0.dtype)  # (the QP cost does not enter the min-max ranks)
+
+    def one(s):
+        rw = _take_rows(rows, s.W)
+        common = rw.scale / jnp.max(rw.scale)
+        groups = _minmax_candidates((rw.gx * common, rw.gy * common, rw.c * common,
+                                     rw.b * common), v)
+        group, index = _select(groups, rw, f_u, v, rtol, minmax=True)
+        u = jnp.clip(_take_candidate(groups, group, index), -v, v)
+        slack, tol = _norm_slack(rows, u, rtol)
+        raw = -slack * rows.scale
+        in_w = jnp.any(s.W[:, None] == jnp.arange(K)[None, :], 0)
+        t_w = jnp.max(jnp.where(in_w, raw, -jnp.inf))
+        violated = raw > t_w + tol * rows.scale
+        done = ~jnp.any(violated)
+        n_keep = jnp.minimum(jnp.sum(in_w & (raw >= t_w - tol * rows.scale)), s.W.shape[0] - 1)
+        W = jnp.where(done, s.W, _swap(s.W, raw, violated, n_keep))
+        worst = jnp.max(raw)
+        better = done | (worst < s.worst)
+        return _Round(W, group, index, jnp.where(better, u, s.u), jnp.where(better, worst, s.worst),
+                      done, done, s.rounds + 1)
+
+    init = _Round(W0, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), u0,
+                  jnp.asarray(jnp.inf, u0.dtype), skip, skip, jnp.zeros((), jnp.int32))
+    return jax.lax.while_loop(lambda s: ~s.done & (s.rounds < max_rounds), one, init)
+
+
+def _check_static(working_set, norm_bound, projection_steps, max_rounds):
+    if norm_bound not in NORM_BOUNDS:
+        raise ValueError(f"norm_bound must be one of {NORM_BOUNDS}, got {norm_bound!r}")
+    for name, value, low in (("working_set", working_set, 3),
+                             ("projection_steps", projection_steps, 1),
+                             ("max_rounds", max_rounds, 1)):
+        if value is None and name == "working_set":
+            continue
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            allowed = "None or an int" if name == "working_set" else "an int"
+            raise ValueError(f"{name} must be {allowed} >= {low}, got {value!r}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -310,7 +564,8 @@ def safety_filter(
     b=None,
     *,
     mask=None,
-    top_k=None,
+    working_set=WORKING_SET,
+    max_rounds=MAX_ROUNDS,
     norm_bound="exact",
     projection_steps=PROJECTION_STEPS,
 ) -> FilterResult:
@@ -323,19 +578,21 @@ def safety_filter(
       b: ``(K,)`` norm coefficients, ``b >= 0`` (the MR-CBF margin's); zeros if None. Negative
         entries are raised to 0, a sound tightening of the row.
       mask: ``(K,)`` bool, rows with False are ignored whatever their values; all True if None.
-      top_k: static; only the ``top_k`` rows with the smallest lower bound of their slack over the
-        box enter the candidates (rows with a non-negative bound are provably inert). All rows
-        are still checked against the returned ``u``, so ``feasible`` stays truthful.
+      working_set: static; rows per working-set round (>= 3), or None for all K rows in one
+        round. The result is the same (exact) either way; this sets the cost: O(k^3) per round
+        plus O(K k) for the check of every row and the swap.
+      max_rounds: static; rounds per phase before the loop gives up (``converged`` False).
       norm_bound: static; ``"exact"`` keeps ``||u||``; ``"conservative"`` replaces it by the box
         bound ``sqrt(2) v_max`` (rows become half-planes ``G_k u >= c_k + b_k sqrt(2) v_max``),
         and ``feasible``/``violation`` refer to those half-planes.
       projection_steps: static; Newton steps of each single-row projection (candidate 3).
 
     Returns:
-      :class:`FilterResult` (``u`` ``(2,)``; ``feasible``, ``violation``, ``active`` scalars).
-      When no input is feasible, ``u`` is the least violating candidate and ``feasible`` is False.
+      :class:`FilterResult` (``u`` ``(2,)``; scalars ``feasible``, ``violation``, ``active``,
+      ``converged``, ``rounds``). When no input is feasible, ``u`` minimises the worst raw
+      violation over the box and ``feasible`` is False.
     """
-    _check_static(top_k, norm_bound, projection_steps)
+    _check_static(working_set, norm_bound, projection_steps, max_rounds)
     operands = (u_nom, G, c, v_max) + (() if b is None else (b,))
     dtype = jnp.result_type(*operands, float)
     u_nom = jnp.asarray(u_nom, dtype)
@@ -363,22 +620,43 @@ def safety_filter(
     c_live = jnp.where(mask, c, -1.0)
     b_live = jnp.where(mask, b, 0.0)
 
-    rows = _normalise(G_live[:, 0], G_live[:, 1], c_live, b_live)
-    if top_k is not None and top_k < K:
-        reach = (jnp.abs(rows.gx) + jnp.abs(rows.gy)) * v + rows.b * (_SQRT2 * v)
-        _, keep = jax.lax.top_k(reach + rows.c, top_k)  # smallest slack lower bound -reach - c
-        rows = jax.tree.map(lambda x: x[keep], rows)
+    # (no rows at all: one inert row keeps every shape non-empty)
+    rows = _normalise(*((G_live[:, 0], G_live[:, 1], c_live, b_live) if K else
+                        (jnp.zeros(1, dtype), jnp.zeros(1, dtype), -jnp.ones(1, dtype),
+                         jnp.zeros(1, dtype))))
+    n_rows = rows.c.shape[0]
+    k = n_rows if working_set is None else min(working_set, n_rows)
     box = _normalise(*(jnp.asarray(g, dtype) for g in _BOX_G.T), -jnp.broadcast_to(v, (4,)),
                      jnp.zeros((4,), dtype))
-    with_box = jax.tree.map(lambda x, y: jnp.concatenate([x, y]), rows, box)
 
-    # The box projection minimises over the box: if it is feasible it is the optimum (u_nom
-    # itself when feasible), returned bit-exactly.
-    u_box = jnp.clip(u_nom, -v, v)
-    box_ok = jnp.all(constraint_slack(u_box, G_live, c_live, b_live) >= 0)
-    u = jnp.where(box_ok, u_box, _solve(rows, with_box, u_nom, v, rtol, projection_steps))
+    # The phases run on stop-gradient copies; the QP winner is then recomputed from its closed
+    # form on the live rows, so derivatives are those of the winning closed form.
+    f_rows, f_box, f_u, f_v = jax.lax.stop_gradient((rows, box, u_nom, v))
+    u_box = jnp.clip(f_u, -f_v, f_v)
+    slack0 = _norm_slack(f_rows, u_box, rtol)[0]
+    box_ok = jnp.all(slack0 >= 0)  # clip(u_nom) minimises over the box: then it is the optimum
+    W0 = jax.lax.top_k(-slack0, k)[1].astype(jnp.int32)  # the rows most violated at clip(u_nom)
+    qp = _qp_rounds(f_rows, f_box, f_u, f_v, W0, box_ok, rtol, projection_steps, max_rounds)
+    # A constant row (G = 0, b = 0) only floors the worst violation: any minimiser of the other
+    # rows' worst violation minimises it too. The min-max phase sees it as a copy of the row most
+    # violated at the QP phase's point (a constant would make the minimiser set a plateau, on
+    # which a working set can cycle).
+    constant = (f_rows.g_norm == 0) & (f_rows.b == 0)
+    raw0 = -_norm_slack(f_rows, qp.u, rtol)[0] * f_rows.scale
+    worst_row = jnp.argmax(jnp.where(constant, -jnp.inf, raw0))
+    mm_rows = _Rows(*(jnp.where(constant, _pick(x, worst_row), x) for x in f_rows))
+    raw0 = jnp.where(constant, -jnp.inf, raw0)
+    k_mm = min(n_rows, k + MINMAX_EXTRA)
+    mm = _minmax_rounds(mm_rows, qp.u, f_v, jax.lax.top_k(raw0, k_mm)[1].astype(jnp.int32),
+                        qp.certified, rtol, max_rounds)
 
-    # Truthful flags: every unmasked row (pruned or not) against the returned u.
+    live = _take_rows(rows, qp.W)
+    row = _Rows(*(_pick(x, jnp.minimum(qp.index, k - 1)) for x in live))
+    mu_k = _multipliers(row, u_nom[0], u_nom[1], projection_steps)
+    u_qp = _qp_point(qp.group, qp.index, live, _with_box(live, box), u_nom, v, mu_k)
+    u = jnp.where(box_ok, jnp.clip(u_nom, -v, v), jnp.where(qp.certified, u_qp, mm.u))
+
+    # Truthful flags: every unmasked row against the returned u.
     slack = constraint_slack(u, G_live, c_live, b_live)
     norm_u = safe_norm(u)
     g_norm = norm2(G_live[:, 0], G_live[:, 1])
@@ -387,4 +665,5 @@ def safety_filter(
     violation = jnp.where(feasible, 0.0, jnp.max(jnp.maximum(-slack, 0.0), initial=0.0))
     step_tol = max(1e-9, 100.0 * float(jnp.finfo(dtype).eps))
     active = safe_norm(u - u_nom) > step_tol * (1.0 + safe_norm(u_nom))
-    return FilterResult(u, feasible, violation.astype(dtype), active)
+    return FilterResult(u, feasible, violation.astype(dtype), active,
+                        qp.certified | mm.certified, qp.rounds + mm.rounds)

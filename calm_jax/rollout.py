@@ -62,7 +62,7 @@ class Static:
 
     n_steps: int = 3000
     dt: float = 0.02
-    top_k: int = 4
+    working_set: int = 4
     window: int = 4
     deadlock_steps: int = 250
     deadlock_progress: float = 0.25
@@ -170,7 +170,8 @@ def control(key, x, level, world: World, tables: LipschitzTables, p: RunParams, 
     a, b = margin_coefficients(L, eps, p.gamma)
     G, c = constraint_rows(h, lfh, lgh, a, p.gamma)
     u_nom = nominal_control(x_hat, world.route, v_max, p.gain)
-    res = safety_filter(u_nom, G, c, v_max, b, mask=world.obstacle_mask, top_k=st.top_k)
+    res = safety_filter(u_nom, G, c, v_max, b, mask=world.obstacle_mask,
+                        working_set=st.working_set)
     h_hat = jnp.min(robust_barrier(h, a, p.gamma))
     margin = value_at_min(h, safety_margin(a, b, res.u))
     return dict(x_hat=x_hat, sigma_true=sigma_true, sigma_star=e_hat / perc.confidence,
