@@ -446,13 +446,16 @@ def _take_candidate(groups, group, index):
 
 
 class _Round(NamedTuple):
-    """Loop state of one working-set phase (all stop-gradient)."""
+    """State of one working-set phase after a round (all stop-gradient)."""
 
     W: jax.Array  # (k,) int32 rows in the working set
-    group: jax.Array  # () winner of the last round (QP phase: for the live recomputation)
+    group: jax.Array  # () the round's winner (QP phase: for the live recomputation)
     index: jax.Array
-    u: jax.Array  # (2,) QP: the last round's solution; min-max: the least violating one so far
+    u: jax.Array  # (2,) QP: the round's solution; min-max: the least violating one so far
     worst: jax.Array  # () min-max: the worst raw violation of every row at u
+    badness: jax.Array  # (K,) how binding each row is at the round's solution (for the swap)
+    violated: jax.Array  # (K,) rows that the round's solution violates
+    n_keep: jax.Array  # () rows of W that the next swap keeps
     done: jax.Array  # () the phase has concluded (certified, or the relaxation is infeasible)
     certified: jax.Array  # () its result is exact for ALL rows
     rounds: jax.Array  # () int32
@@ -466,29 +469,44 @@ def _norm_slack(rows, u, rtol):
     return slack, rtol * (1.0 / rows.scale + jnp.abs(rows.c) + (rows.g_norm + rows.b) * n)
 
 
-def _swap(W, badness, violated, n_keep):
+def _members(W, K):
+    """``(K,)`` bool: which rows are in ``W``."""
+    return jnp.any(W[:, None] == jnp.arange(K)[None, :], 0)
+
+
+def _swap(s: _Round):
     """Next working set: the ``n_keep`` rows of ``W`` with the largest ``badness`` stay, the
     most violated rows come in, other rows of ``W`` fill what is left; -> ``(k,)`` int32."""
-    K, k = badness.shape[0], W.shape[0]
-    hot = W[:, None] == jnp.arange(K)[None, :]
-    bad_w = jnp.sum(jnp.where(hot, badness[None, :], 0.0), 1)
+    K, k = s.badness.shape[0], s.W.shape[0]
+    hot = s.W[:, None] == jnp.arange(K)[None, :]
+    bad_w = jnp.sum(jnp.where(hot, s.badness[None, :], 0.0), 1)
     slot = np.arange(k)
     ahead = (bad_w[None, :] > bad_w[:, None]) | ((bad_w[None, :] == bad_w[:, None])
                                                   & (slot[None, :] < slot[:, None]))
-    slot_key = jnp.where(jnp.sum(ahead, 1) < n_keep, 4.0, 1.0)
-    pos = jnp.maximum(badness, 0.0)
-    key = jnp.where(violated, 2.0 + pos / (1.0 + pos), 0.0)
+    slot_key = jnp.where(jnp.sum(ahead, 1) < s.n_keep, 4.0, 1.0)
+    pos = jnp.maximum(s.badness, 0.0)
+    key = jnp.where(s.violated, 2.0 + pos / (1.0 + pos), 0.0)
     key = jnp.maximum(key, jnp.max(jnp.where(hot, slot_key[:, None], 0.0), 0))
     return jax.lax.top_k(key, k)[1].astype(jnp.int32)
 
 
-def _qp_rounds(rows, box, u_nom, v, W0, box_ok, rtol, projection_steps, max_rounds):
-    """Working-set rounds of the QP on stop-gradient ``rows`` (K) from ``W0`` -> :class:`_Round`
-    (``certified``: the optimum of all rows; done and not certified: the relaxation on ``W``
-    is infeasible, hence so is the full problem)."""
+def _phase(first_round, next_round, max_rounds):
+    """The first round as straight-line code (nearly every batch needs it, and XLA fuses it
+    with its surroundings), then ``lax.while_loop`` rounds on swapped working sets while some
+    instance is not done (under ``vmap``: while ANY is not)."""
+    return jax.lax.while_loop(lambda s: ~s.done & (s.rounds < max_rounds),
+                              lambda s: next_round(s, _swap(s)), first_round)
 
-    def one(s):
-        rw = _take_rows(rows, s.W)
+
+def _qp_phase(rows, box, u_nom, v, W0, box_ok, rtol, projection_steps, max_rounds):
+    """The QP on stop-gradient ``rows`` (K) from working set ``W0`` -> :class:`_Round`
+    (``certified``: the optimum of all rows; done and not certified: the relaxation on ``W``
+    is infeasible, hence so is the full problem). ``box_ok``: ``clip(u_nom)`` is feasible,
+    nothing to do."""
+    zero = jnp.zeros((), jnp.int32)
+
+    def solve(s, W):
+        rw = _take_rows(rows, W)
         wb = _with_box(rw, box)
         groups, mu = _qp_candidates(rw, wb, u_nom[0], u_nom[1], projection_steps)
         group, index = _select(groups, rw, u_nom, v, rtol, minmax=False)
@@ -496,47 +514,51 @@ def _qp_rounds(rows, box, u_nom, v, W0, box_ok, rtol, projection_steps, max_roun
         u = _qp_point(group, index, rw, wb, u_nom, v, mu_k)
         slack, tol = _norm_slack(rows, u, rtol)
         violated = slack < -tol
-        in_w = jnp.any(s.W[:, None] == jnp.arange(rows.c.shape[0])[None, :], 0)
         optimal = ~jnp.any(violated)
-        done = optimal | jnp.any(violated & in_w)
-        W = jnp.where(done, s.W, _swap(s.W, -slack, violated, 2))
-        return _Round(W, group, index, u, s.worst, done, optimal, s.rounds + 1)
+        done = optimal | jnp.any(violated & _members(W, rows.c.shape[0]))
+        return _Round(W, group, index, u, s.worst, -slack, violated, s.n_keep, done, optimal,
+                      s.rounds + 1)
 
-    init = _Round(W0, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.clip(u_nom, -v, v),
-                  jnp.zeros((), u_nom.dtype), box_ok, box_ok, jnp.zeros((), jnp.int32))
-    return jax.lax.while_loop(lambda s: ~s.done & (s.rounds < max_rounds), one, init)
-
-
-def _minmax_rounds(rows, u0, v, W0, skip, rtol, max_rounds):
-    """Working-set rounds of ``min_u max_k`` raw violation over the box on stop-gradient
-    ``rows`` (K) from ``W0`` and the point ``u0`` -> :class:`_Round` (``certified``: the
-    minimiser for all rows). ``skip``: nothing to do (the QP phase was certified)."""
     K = rows.c.shape[0]
+    init = _Round(W0, zero, zero, jnp.clip(u_nom, -v, v), jnp.zeros((), u_nom.dtype),
+                  jnp.zeros((K,), u_nom.dtype), jnp.zeros((K,), bool), jnp.asarray(2, jnp.int32), box_ok,
+                  box_ok, zero)
+    first = jax.tree.map(lambda a, b: jnp.where(box_ok, a, b), init, solve(init, W0))
+    return _phase(first, solve, max_rounds)
+
+
+def _minmax_phase(rows, u0, v, W0, skip, rtol, max_rounds):
+    """``min_u max_k`` raw violation over the box on stop-gradient ``rows`` (K) from working
+    set ``W0`` and the point ``u0`` -> :class:`_Round` (``certified``: the minimiser for all
+    rows). ``skip``: nothing to do (the QP phase was certified)."""
+    K = rows.c.shape[0]
+    zero = jnp.zeros((), jnp.int32)
     f_u = jnp.zeros((2,), u0.dtype)  # (the QP cost does not enter the min-max ranks)
 
-    def one(s):
-        rw = _take_rows(rows, s.W)
+    def solve(s, W):
+        rw = _take_rows(rows, W)
         common = rw.scale / jnp.max(rw.scale)
         groups = _minmax_candidates((rw.gx * common, rw.gy * common, rw.c * common,
                                      rw.b * common), v)
         group, index = _select(groups, rw, f_u, v, rtol, minmax=True)
         u = jnp.clip(_take_candidate(groups, group, index), -v, v)
         slack, tol = _norm_slack(rows, u, rtol)
-        raw = -slack * rows.scale
-        in_w = jnp.any(s.W[:, None] == jnp.arange(K)[None, :], 0)
+        raw, tol = -slack * rows.scale, tol * rows.scale
+        in_w = _members(W, K)
         t_w = jnp.max(jnp.where(in_w, raw, -jnp.inf))
-        violated = raw > t_w + tol * rows.scale
+        violated = raw > t_w + tol
         done = ~jnp.any(violated)
-        n_keep = jnp.minimum(jnp.sum(in_w & (raw >= t_w - tol * rows.scale)), s.W.shape[0] - 1)
-        W = jnp.where(done, s.W, _swap(s.W, raw, violated, n_keep))
+        n_keep = jnp.minimum(jnp.sum(in_w & (raw >= t_w - tol)), W.shape[0] - 1).astype(jnp.int32)
         worst = jnp.max(raw)
         better = done | (worst < s.worst)
         return _Round(W, group, index, jnp.where(better, u, s.u), jnp.where(better, worst, s.worst),
-                      done, done, s.rounds + 1)
+                      raw, violated, n_keep, done, done, s.rounds + 1)
 
-    init = _Round(W0, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), u0,
-                  jnp.asarray(jnp.inf, u0.dtype), skip, skip, jnp.zeros((), jnp.int32))
-    return jax.lax.while_loop(lambda s: ~s.done & (s.rounds < max_rounds), one, init)
+    init = _Round(W0, zero, zero, u0, jnp.asarray(jnp.inf, u0.dtype), jnp.zeros((K,), u0.dtype),
+                  jnp.zeros((K,), bool), zero, skip, skip, zero)
+    # (rarely run at all: its first round is a loop round too)
+    return jax.lax.while_loop(lambda s: ~s.done & (s.rounds < max_rounds),
+                              lambda s: solve(s, jnp.where(s.rounds == 0, s.W, _swap(s))), init)
 
 
 def _check_static(working_set, norm_bound, projection_steps, max_rounds):
@@ -636,19 +658,16 @@ def safety_filter(
     slack0 = _norm_slack(f_rows, u_box, rtol)[0]
     box_ok = jnp.all(slack0 >= 0)  # clip(u_nom) minimises over the box: then it is the optimum
     W0 = jax.lax.top_k(-slack0, k)[1].astype(jnp.int32)  # the rows most violated at clip(u_nom)
-    qp = _qp_rounds(f_rows, f_box, f_u, f_v, W0, box_ok, rtol, projection_steps, max_rounds)
+    qp = _qp_phase(f_rows, f_box, f_u, f_v, W0, box_ok, rtol, projection_steps, max_rounds)
     # A constant row (G = 0, b = 0) only floors the worst violation: any minimiser of the other
     # rows' worst violation minimises it too. The min-max phase sees it as a copy of the row most
     # violated at the QP phase's point (a constant would make the minimiser set a plateau, on
     # which a working set can cycle).
     constant = (f_rows.g_norm == 0) & (f_rows.b == 0)
-    raw0 = -_norm_slack(f_rows, qp.u, rtol)[0] * f_rows.scale
-    worst_row = jnp.argmax(jnp.where(constant, -jnp.inf, raw0))
-    mm_rows = _Rows(*(jnp.where(constant, _pick(x, worst_row), x) for x in f_rows))
-    raw0 = jnp.where(constant, -jnp.inf, raw0)
-    k_mm = min(n_rows, k + MINMAX_EXTRA)
-    mm = _minmax_rounds(mm_rows, qp.u, f_v, jax.lax.top_k(raw0, k_mm)[1].astype(jnp.int32),
-                        qp.certified, rtol, max_rounds)
+    raw0 = jnp.where(constant, -jnp.inf, -_norm_slack(f_rows, qp.u, rtol)[0] * f_rows.scale)
+    W0_mm = jax.lax.top_k(raw0, min(n_rows, k + MINMAX_EXTRA))[1].astype(jnp.int32)
+    mm_rows = _Rows(*(jnp.where(constant, _pick(x, W0_mm[0]), x) for x in f_rows))
+    mm = _minmax_phase(mm_rows, qp.u, f_v, W0_mm, qp.certified, rtol, max_rounds)
 
     live = _take_rows(rows, qp.W)
     row = _Rows(*(_pick(x, jnp.minimum(qp.index, k - 1)) for x in live))
