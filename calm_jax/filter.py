@@ -157,6 +157,7 @@ def _vertex(i, j, sign):
     ``rho >= 0``.
     """
     (gxi, gyi, ci, bi), (gxj, gyj, cj, bj) = i, j
+    sign = jnp.asarray(sign, jnp.result_type(ci, cj))
     ax, ay = ci * gxj - cj * gxi, ci * gyj - cj * gyi
     d = ci * bj - cj * bi
     norm_a = norm2(ax, ay)

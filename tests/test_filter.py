@@ -367,12 +367,11 @@ def _obstacle_instances(rng, n, K, n_near_max=4):
     return u_nom, grad, -gamma * h + a, b, v
 
 
-_batched_filter_top4 = jax.jit(
-    jax.vmap(lambda u_nom, G, c, b, mask, v: safety_filter(u_nom, G, c, v, b, mask=mask, top_k=4))
-)
+_batched_filter_all_rows = jax.jit(jax.vmap(
+    lambda u_nom, G, c, b, mask, v: safety_filter(u_nom, G, c, v, b, mask=mask, working_set=None)))
 
 
-def test_top_k_pruning_matches_full_search():
+def test_working_set_matches_all_rows():
     rng = np.random.default_rng(3)
     n, K = N_INSTANCES, 12  # the shape of the cross-checks: _batched_filter compiles once
     u_nom, G, c, b, v = _obstacle_instances(rng, n, K)
@@ -391,8 +390,9 @@ def test_top_k_pruning_matches_full_search():
             batch["b"] = 0 * batch["b"]
         else:
             batch["b"][:, :K] = b
-        out_full = _run_batch(batch)
-        out_pruned = jax.tree.map(np.asarray, _batched_filter_top4(*_args(batch)))
+        out_pruned = _run_batch(batch)  # the rollout's working set
+        out_full = jax.tree.map(np.asarray, _batched_filter_all_rows(*_args(batch)))
+        assert out_pruned.converged.all() and out_full.converged.all()
         np.testing.assert_array_equal(out_full.feasible, out_pruned.feasible)
         cost_full = np.sum((out_full.u - u_nom) ** 2, -1)
         cost_pruned = np.sum((out_pruned.u - u_nom) ** 2, -1)
@@ -400,6 +400,114 @@ def test_top_k_pruning_matches_full_search():
         assert ok.mean() > 0.5
         np.testing.assert_allclose(cost_pruned[ok], cost_full[ok], rtol=0, atol=1e-9)
         np.testing.assert_allclose(out_pruned.u[ok], out_full.u[ok], rtol=0, atol=1e-5)
+
+
+K_CLUSTER = 64
+
+
+def _clustered_instances(rng, n, cone):
+    """Held-out instances where many rows are nearly active (DESIGN section 4): a robot at the
+    origin in a ring of obstacles at clearances 0.05-0.6 m, or in a channel lined on both sides,
+    K in {6, 12, 24, 48, 64}, padded to K_CLUSTER rows; rows (6):
+    grad h . u - b ||u|| >= -gamma h + a."""
+    out = []
+    for m in range(n):
+        K = (6, 12, 24, 48, 64)[m % 5]
+        v, gamma, eps = rng.uniform(0.5, 1.5), rng.uniform(0.5, 3.0), rng.uniform(0.0, 0.3)
+        if rng.random() < 0.5:  # ring
+            towards = (np.sort(rng.uniform(0, 2 * np.pi, K)) if rng.random() < 0.5 else
+                       np.linspace(0, 2 * np.pi, K, endpoint=False) + rng.normal(0, 0.05, K))
+            h = rng.uniform(0.05, 0.6, K)
+        else:  # channel of half-width 0.1-0.6 m along a random direction
+            th = rng.uniform(0, 2 * np.pi)
+            side = np.where(np.arange(K) % 2 == 0, 1.0, -1.0)
+            p = np.stack([rng.uniform(-3, 3, K), side * (rng.uniform(0.1, 0.6)
+                                                         + rng.uniform(0, 0.3, K))], -1)
+            p = p @ np.array([[np.cos(th), np.sin(th)], [-np.sin(th), np.cos(th)]])
+            towards = np.arctan2(p[:, 1], p[:, 0])
+            h = np.clip(np.linalg.norm(p, axis=1) * rng.uniform(0.3, 1.0, K), 0.05, 3.0)
+        pad = K_CLUSTER - K
+        out.append(dict(
+            u_nom=rng.normal(size=2) * v * 1.5,
+            G=np.concatenate([-np.stack([np.cos(towards), np.sin(towards)], -1),
+                              1e6 * rng.normal(size=(pad, 2))]),
+            c=np.concatenate([-gamma * h + eps * rng.uniform(0.5, 1.5, K),
+                              1e6 * rng.normal(size=pad)]),
+            b=np.concatenate([eps * rng.uniform(0.0, 1.0, K) if cone else np.zeros(K),
+                              1e6 * np.abs(rng.normal(size=pad))]),
+            mask=np.arange(K_CLUSTER) < K, v=v))
+    return out
+
+
+def _minmax_reference(G, c, b, v):
+    """``min_{|u_i| <= v} max_k (c_k - G_k u + b_k ||u||)`` by clarabel on the epigraph
+    ``(u, t)``: ``(G_k u - c_k + t, b_k u)`` in SOC(3) (a half-plane where b_k = 0)."""
+    A, rhs, cones = [], [], []
+    lin = b <= 0
+    for k in np.flatnonzero(lin):
+        A.append(np.concatenate([-G[k], [-1.0]])[None]), rhs.append([-c[k]])
+    if lin.any():
+        cones.append(clarabel.NonnegativeConeT(int(lin.sum())))
+    A.append(np.array([[1.0, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]]))
+    rhs.append(v * np.ones(4))
+    cones.append(clarabel.NonnegativeConeT(4))
+    for k in np.flatnonzero(~lin):
+        A.append(np.concatenate([np.concatenate([-G[k], [-1.0]])[None],
+                                 np.concatenate([-b[k] * np.eye(2), np.zeros((2, 1))], 1)]))
+        rhs.append([-c[k], 0.0, 0.0])
+        cones.append(clarabel.SecondOrderConeT(3))
+    settings_ = clarabel.DefaultSettings()
+    settings_.verbose = False
+    settings_.tol_gap_abs = settings_.tol_gap_rel = settings_.tol_feas = 1e-11
+    sol = clarabel.DefaultSolver(sp.csc_matrix((3, 3)), np.array([0.0, 0.0, 1.0]),
+                                 sp.csc_matrix(np.concatenate(A)),
+                                 np.concatenate(rhs).astype(float), cones, settings_).solve()
+    assert sol.status in (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved)
+    return sol.obj_val
+
+
+def _check_least_violating(instances, out):
+    """Every infeasible instance: ``u`` minimises the worst raw violation (clarabel's epigraph
+    optimum) -> (number checked, worst gap)."""
+    gaps = [out.violation[n] - _minmax_reference(*_live(inst), inst["v"])
+            for n, inst in enumerate(instances) if not out.feasible[n]]
+    return len(gaps), max(np.abs(gaps), default=0.0)
+
+
+@pytest.mark.parametrize("cone", [False, True])
+def test_clustered_instances_match_all_row_references(cone):
+    """With the rollout's working set: the optimum equals quadprog / clarabel on ALL rows, the
+    feasibility flags agree, and infeasible instances get the exact least-violating input."""
+    rng = np.random.default_rng(10 + cone)
+    instances = _clustered_instances(rng, 250, cone)
+    out = _run_batch(_batch(instances))
+    assert out.converged.all()
+    ref = ((lambda u_nom, G, c, b, v: _socp(u_nom, G, c, b, v)[0]) if cone else
+           (lambda u_nom, G, c, b, v: _qp(u_nom, G, c, v)))
+    worst_gap, _, worst_slack, n_compared, _, disagree = _compare_with_reference(
+        instances, out, ref,
+        (lambda *a: _socp(*a)[1] == clarabel.SolverStatus.PrimalInfeasible) if cone else
+        (lambda u_nom, G, c, b, v: _qp(u_nom, G, c, v) is None))
+    n_infeasible, minmax_gap = _check_least_violating(instances, out)
+    print(f"\nclustered b{'>' if cone else '='}0: {n_compared} feasible compared (cost gap "
+          f"{worst_gap:.1e}), {n_infeasible} infeasible (min-max gap {minmax_gap:.1e}), "
+          f"rounds mean {out.rounds.mean():.2f} max {out.rounds.max()}")
+    assert n_compared > 50 and n_infeasible > 10
+    assert worst_gap <= 1e-8 and worst_slack >= -1e-9 and not disagree
+    assert minmax_gap <= 1e-8
+
+
+def test_random_infeasible_instances_get_the_least_violating_input():
+    rng = np.random.default_rng(12)
+    instances = [_instance(rng, cone=n % 2 == 1) for n in range(400)]
+    out = _run_batch(_batch(instances))
+    checked = [n for n in range(len(instances)) if not out.feasible[n] and out.converged[n]]
+    n_infeasible, gap = _check_least_violating([instances[n] for n in checked],
+                                               jax.tree.map(lambda x: x[checked], out))
+    print(f"\nrandom: {n_infeasible} infeasible, min-max gap {gap:.1e}, "
+          f"{int((~out.converged).sum())} not converged")
+    assert n_infeasible > 100 and gap <= 1e-8
+    assert out.converged.mean() >= 0.99  # (degenerate rows: coincident, parallel, zero)
 
 
 def test_conservative_mode_is_the_exact_qp_with_shifted_c():
@@ -468,10 +576,10 @@ def test_known_answers():
     out = _solve([0.5, 0.5], [[1.0, 0.0], [-1.0, 0.0]], [1.0, 1.0], 2.0)
     assert not out.feasible
     np.testing.assert_allclose([out.violation, out.u[0]], [1.0, 0.0], atol=1e-9)
-    # infeasible beyond the box: u_0 >= 2 with v_max = 1 -> u_0 = 1, violation 1
+    # infeasible beyond the box: u_0 >= 2 with v_max = 1 -> u_0 = 1 (any u_1), violation 1
     out = _solve([0.0, 0.5], [[1.0, 0.0]], [2.0], 1.0)
-    assert not out.feasible
-    np.testing.assert_allclose(out.u, [1.0, 0.5], atol=1e-6)
+    assert not out.feasible and out.converged
+    np.testing.assert_allclose(out.u[0], 1.0, atol=1e-6)
     np.testing.assert_allclose(out.violation, 1.0, atol=1e-9)
     # an all-zero row is satisfied; a zero row with c > 0 is not
     assert _solve([0.0, 0.0], [[0.0, 0.0]], [0.0], 1.0).feasible
@@ -483,7 +591,7 @@ _TARGET = np.array([0.3, -0.2])
 
 
 def _loss(u_nom, G, c, b, mask, v):
-    out = safety_filter(u_nom, G, c, v, b, mask=mask, top_k=4)
+    out = safety_filter(u_nom, G, c, v, b, mask=mask)
     return jnp.sum((out.u - _TARGET) ** 2) + jnp.sum(out.u), out.feasible
 
 
@@ -562,9 +670,11 @@ def test_rejects_bad_arguments():
     u, G, c = jnp.zeros(2), jnp.zeros((2, 2)), jnp.zeros(2)
     with pytest.raises(ValueError, match="norm_bound"):
         safety_filter(u, G, c, 1.0, norm_bound="loose")
-    for top_k in (0, 2.5, True):
-        with pytest.raises(ValueError, match="top_k"):
-            safety_filter(u, G, c, 1.0, top_k=top_k)
+    for working_set in (2, 2.5, True):
+        with pytest.raises(ValueError, match="working_set"):
+            safety_filter(u, G, c, 1.0, working_set=working_set)
+    with pytest.raises(ValueError, match="max_rounds"):
+        safety_filter(u, G, c, 1.0, max_rounds=0)
     with pytest.raises(ValueError, match="expects"):
         safety_filter(u, jnp.zeros((2, 3)), c, 1.0)
     with pytest.raises(ValueError, match="v_max"):
@@ -588,11 +698,11 @@ def test_timing_report():
     rng = np.random.default_rng(7)
     for K in (2, 8, 30):
         u_nom, G, c, b, v = _obstacle_instances(rng, 1024, K)
-        f = jax.jit(jax.vmap(lambda *a: safety_filter(*a[:4], a[4], top_k=4)))
+        f = jax.jit(jax.vmap(lambda *a: safety_filter(*a[:4], a[4])))
         jax.block_until_ready(f(u_nom, G, c, v, b))
         times = []
         for _ in range(10):
             t0 = time.perf_counter()
             jax.block_until_ready(f(u_nom, G, c, v, b))
             times.append(time.perf_counter() - t0)
-        print(f"\nK={K}, top_k=4, 1024 instances: {1e3 * np.median(times):.1f} ms")
+        print(f"\nK={K}, working set 4, 1024 instances: {1e3 * np.median(times):.1f} ms")
