@@ -55,7 +55,7 @@ def bench_rollout(world: str, robot: str, batch: int, steps: int, repeats: int) 
             "peak_rss_mib": peak_rss_mib()}
 
 
-def bench_filter(k: int, batch: int, repeats: int, top_k: int = 4) -> dict:
+def bench_filter(k: int, batch: int, repeats: int) -> dict:
     """Filter solves per second for K constraint rows (b = 0 and b > 0) at one batch size."""
     rng = np.random.default_rng(0)
     th = rng.uniform(0, 2 * np.pi, (batch, k))
@@ -65,7 +65,7 @@ def bench_filter(k: int, batch: int, repeats: int, top_k: int = 4) -> dict:
     out = {"K": k, "batch": batch}
 
     def solve(u, g, cc, bb=None):  # b = None: the exact half-plane QP (b known to be zero)
-        return safety_filter(u, g, cc, 1.0, bb, top_k=min(top_k, k))
+        return safety_filter(u, g, cc, 1.0, bb)  # the rollout's default working set
 
     fn = jax.jit(jax.vmap(solve))
     for name, b in (("b0", None), ("b_pos", jnp.asarray(rng.uniform(0, 0.3, (batch, k))))):
@@ -78,10 +78,14 @@ def bench_filter(k: int, batch: int, repeats: int, top_k: int = 4) -> dict:
     return out
 
 
+CBFPY_BACKENDS = ("qpax", "elastiqp")
+
+
 def bench_cbfpy(batch: int, repeats: int, k: int = 2) -> dict | None:
     """The same half-plane filter (K rows ``G u >= -h(z)``, box ``|u_i| <= 1``, b = 0) solved
-    by cbfpy (a registry JAX CBF library; iterative QP by qpax) and by ours, in one run, on the
-    same ``batch`` states; None if cbfpy is not installed (``pip install cbfpy``)."""
+    by cbfpy (a registry JAX CBF library) with each of its QP backends (qpax; elastiqp, its
+    fastest) and by ours, in one run, on the same ``batch`` states; None if cbfpy is not
+    installed (``pip install cbfpy 'elastiqp[jax]'``)."""
     try:
         from cbfpy import CBF, CBFConfig
     except ImportError:
@@ -95,8 +99,9 @@ def bench_cbfpy(batch: int, repeats: int, k: int = 2) -> dict | None:
     Gj, offj = jnp.asarray(G, z.dtype), jnp.asarray(offset, z.dtype)
 
     class _Config(CBFConfig):  # single integrator, K affine barriers h(z) = G z + offset
-        def __init__(self):
-            super().__init__(n=2, m=2, u_min=-jnp.ones(2), u_max=jnp.ones(2), relax_qp=False)
+        def __init__(self, backend):
+            super().__init__(n=2, m=2, u_min=-jnp.ones(2), u_max=jnp.ones(2), relax_qp=False,
+                             backend=backend)
 
         def f(self, z):
             return jnp.zeros_like(z)
@@ -107,18 +112,25 @@ def bench_cbfpy(batch: int, repeats: int, k: int = 2) -> dict | None:
         def h_1(self, z):
             return Gj @ z + offj
 
-    cbf = CBF.from_config(_Config())
-    theirs = jax.jit(jax.vmap(cbf.safety_filter))
     ours = jax.jit(jax.vmap(lambda z, u: safety_filter(u, Gj, -(Gj @ z + offj), 1.0)))
+    res = ours(z, u_nom)
     out = {"K": k, "batch": batch}
-    for name, fn in (("cbfpy", theirs), ("calm_jax", lambda z, u: ours(z, u).u)):
-        jax.block_until_ready(fn(z, u_nom))
-        out[f"{name}_solves_per_s"] = batch / _timed(fn, z, u_nom, repeats=repeats)
-    u_theirs, res = np.asarray(theirs(z, u_nom)), ours(z, u_nom)
-    both = np.asarray(res.feasible) & np.all(np.isfinite(u_theirs), -1)
-    out["compared"] = int(both.sum())  # cbfpy (relax_qp=False) returns NaN where infeasible
-    out["max_abs_diff"] = float(np.max(np.abs(u_theirs - np.asarray(res.u))[both], initial=0.0))
-    out["speedup"] = out["calm_jax_solves_per_s"] / out["cbfpy_solves_per_s"]
+    out["calm_jax_solves_per_s"] = batch / _timed(lambda a, b: ours(a, b).u, z, u_nom,
+                                                  repeats=repeats)
+    for backend in CBFPY_BACKENDS:
+        try:
+            theirs = jax.jit(jax.vmap(CBF.from_config(_Config(backend)).safety_filter))
+            u_theirs = np.asarray(theirs(z, u_nom))
+        except Exception as e:  # a backend that is not installed
+            out[f"cbfpy_{backend}_error"] = f"{type(e).__name__}: {e}"
+            continue
+        out[f"cbfpy_{backend}_solves_per_s"] = batch / _timed(theirs, z, u_nom, repeats=repeats)
+        both = np.asarray(res.feasible) & np.all(np.isfinite(u_theirs), -1)
+        out[f"cbfpy_{backend}_compared"] = int(both.sum())
+        out[f"cbfpy_{backend}_max_abs_diff"] = float(
+            np.max(np.abs(u_theirs - np.asarray(res.u))[both], initial=0.0))
+        out[f"speedup_vs_{backend}"] = (out["calm_jax_solves_per_s"]
+                                        / out[f"cbfpy_{backend}_solves_per_s"])
     return out
 
 
@@ -158,7 +170,8 @@ def main(argv=None) -> None:
     ap.add_argument("--filter-batch", type=int, default=1024)
     ap.add_argument("--tables", action="store_true", help="also time the Lipschitz table build")
     ap.add_argument("--compare", action="store_true",
-                    help="also time cbfpy (if installed) on the same K = 2 half-plane filter")
+                    help="also time cbfpy (qpax and elastiqp backends, if installed) on the "
+                         "same half-plane filters, K as --filter-k")
     ap.add_argument("--json", default=None, help="write all figures to this JSON file")
     a = ap.parse_args(argv)
     sweep.enable_host_devices()  # (no compilation cache: compile times are measured)
@@ -185,31 +198,40 @@ def main(argv=None) -> None:
                       f"{r['run_s']:>9.3f}{r['robot_steps_per_s'] / 1e6:>11.3f}"
                       f"{r['peak_rss_mib']:>10.0f}", flush=True)
     if a.filter_k:
-        print(f"\nfilter alone, batch {a.filter_batch}, top_k 4:")
+        print(f"\nfilter alone, batch {a.filter_batch}, working set 4:")
         print(f"{'K':>4}{'b=0 M solves/s':>16}{'b>0 M solves/s':>16}")
         for k in (int(x) for x in a.filter_k.split(",")):
             f = bench_filter(k, a.filter_batch, a.repeats)
             frows.append(f)
             print(f"{k:>4}{f['b0_solves_per_s'] / 1e6:>16.3f}"
                   f"{f['b_pos_solves_per_s'] / 1e6:>16.3f}", flush=True)
-    crow = None
+    crows = []
     if a.compare:
-        crow = bench_cbfpy(a.filter_batch, a.repeats)
-        if crow is None:
-            print("\ncompare: cbfpy is not installed (pip install cbfpy); skipped")
-        else:
-            print(f"\nK = 2, b = 0, batch {a.filter_batch}: cbfpy "
-                  f"{crow['cbfpy_solves_per_s'] / 1e6:.4f} M solves/s, calm_jax "
-                  f"{crow['calm_jax_solves_per_s'] / 1e6:.3f} M solves/s "
-                  f"({crow['speedup']:.0f}x); max |u - u_cbfpy| = {crow['max_abs_diff']:.1e} over "
-                  f"{crow['compared']} feasible instances")
+        for k in (int(x) for x in (a.filter_k or "2,8,30").split(",")):
+            crow = bench_cbfpy(a.filter_batch, a.repeats, k)
+            if crow is None:
+                print("\ncompare: cbfpy is not installed (pip install cbfpy 'elastiqp[jax]'); "
+                      "skipped")
+                break
+            crows.append(crow)
+            line = [f"K = {k}, b = 0, batch {a.filter_batch}: calm_jax "
+                    f"{crow['calm_jax_solves_per_s'] / 1e6:.3f} M solves/s"]
+            for backend in CBFPY_BACKENDS:
+                if f"speedup_vs_{backend}" in crow:
+                    line.append(f"cbfpy+{backend} {crow[f'cbfpy_{backend}_solves_per_s'] / 1e6:.4f}"
+                                f" M ({crow[f'speedup_vs_{backend}']:.1f}x; max |du| "
+                                f"{crow[f'cbfpy_{backend}_max_abs_diff']:.1e} over "
+                                f"{crow[f'cbfpy_{backend}_compared']})")
+                else:
+                    line.append(f"cbfpy+{backend} failed: {crow[f'cbfpy_{backend}_error']}")
+            print(("\n" if k == 2 else "") + "; ".join(line), flush=True)
     if a.json:
         write_json(a.json, {
             "machine": {"platform": platform.platform(), "processor": platform.processor(),
                         "cpu_count": __import__("os").cpu_count(), "python": sys.version},
             "jax": jax.__version__, "backend": jax.default_backend(),
             "devices": [str(d) for d in jax.devices()], "rollout": rows, "filter": frows,
-            "tables": trows, "compare": crow})
+            "tables": trows, "compare": crows})
 
 
 if __name__ == "__main__":

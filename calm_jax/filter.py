@@ -491,12 +491,13 @@ def _swap(s: _Round):
     return jax.lax.top_k(key, k)[1].astype(jnp.int32)
 
 
-def _phase(first_round, next_round, max_rounds):
-    """The first round as straight-line code (nearly every batch needs it, and XLA fuses it
-    with its surroundings), then ``lax.while_loop`` rounds on swapped working sets while some
-    instance is not done (under ``vmap``: while ANY is not)."""
-    return jax.lax.while_loop(lambda s: ~s.done & (s.rounds < max_rounds),
-                              lambda s: next_round(s, _swap(s)), first_round)
+def _rounds(solve, init, max_rounds):
+    """``solve(state, W)`` on ``init.W``, then on swapped working sets, while not done (a
+    ``lax.while_loop``; under ``vmap`` it runs while ANY instance is not done, and not at all
+    when every instance starts done)."""
+    return jax.lax.while_loop(
+        lambda s: ~s.done & (s.rounds < max_rounds),
+        lambda s: solve(s, jnp.where(s.rounds == 0, s.W, _swap(s))), init)
 
 
 def _qp_phase(rows, box, u_nom, v, W0, box_ok, rtol, projection_steps, max_rounds):
@@ -522,10 +523,9 @@ def _qp_phase(rows, box, u_nom, v, W0, box_ok, rtol, projection_steps, max_round
 
     K = rows.c.shape[0]
     init = _Round(W0, zero, zero, jnp.clip(u_nom, -v, v), jnp.zeros((), u_nom.dtype),
-                  jnp.zeros((K,), u_nom.dtype), jnp.zeros((K,), bool), jnp.asarray(2, jnp.int32), box_ok,
-                  box_ok, zero)
-    first = jax.tree.map(lambda a, b: jnp.where(box_ok, a, b), init, solve(init, W0))
-    return _phase(first, solve, max_rounds)
+                  jnp.zeros((K,), u_nom.dtype), jnp.zeros((K,), bool), jnp.asarray(2, jnp.int32),
+                  box_ok, box_ok, zero)
+    return _rounds(solve, init, max_rounds)
 
 
 def _minmax_phase(rows, u0, v, W0, skip, rtol, max_rounds):
@@ -541,8 +541,11 @@ def _minmax_phase(rows, u0, v, W0, skip, rtol, max_rounds):
         common = rw.scale / jnp.max(rw.scale)
         groups = _minmax_candidates((rw.gx * common, rw.gy * common, rw.c * common,
                                      rw.b * common), v)
-        group, index = _select(groups, rw, f_u, v, rtol, minmax=True)
-        u = jnp.clip(_take_candidate(groups, group, index), -v, v)
+        # one flat array: one evaluation to trace and compile (this phase runs rarely)
+        flat = [(jnp.concatenate([jnp.ravel(g[0]) for g in groups]),
+                 jnp.concatenate([jnp.ravel(g[1]) for g in groups]))]
+        group, index = _select(flat, rw, f_u, v, rtol, minmax=True)
+        u = jnp.clip(_take_candidate(flat, group, index), -v, v)
         slack, tol = _norm_slack(rows, u, rtol)
         raw, tol = -slack * rows.scale, tol * rows.scale
         in_w = _members(W, K)
@@ -557,9 +560,7 @@ def _minmax_phase(rows, u0, v, W0, skip, rtol, max_rounds):
 
     init = _Round(W0, zero, zero, u0, jnp.asarray(jnp.inf, u0.dtype), jnp.zeros((K,), u0.dtype),
                   jnp.zeros((K,), bool), zero, skip, skip, zero)
-    # (rarely run at all: its first round is a loop round too)
-    return jax.lax.while_loop(lambda s: ~s.done & (s.rounds < max_rounds),
-                              lambda s: solve(s, jnp.where(s.rounds == 0, s.W, _swap(s))), init)
+    return _rounds(solve, init, max_rounds)
 
 
 def _check_static(working_set, norm_bound, projection_steps, max_rounds):

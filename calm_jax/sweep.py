@@ -72,7 +72,8 @@ def static_for(cfg: C.Config, window: int) -> Static:
     """The compile-time signature of a config's runs, given the envelope window size."""
     sim = cfg.sim
     return Static(
-        n_steps=int(round(sim.horizon / sim.dt)), dt=float(sim.dt), working_set=int(sim.working_set),
+        n_steps=int(round(sim.horizon / sim.dt)), dt=float(sim.dt),
+        working_set=int(sim.working_set),
         window=window, deadlock_steps=int(round(sim.deadlock_time / sim.dt)),
         deadlock_progress=float(sim.deadlock_progress),
         goal_tolerance=float(sim.goal_tolerance), record=bool(sim.record))

@@ -20,7 +20,7 @@ def test_bench_writes_json(tmp_path, capsys, monkeypatch):
     assert row["compile_s"] > 0 and row["peak_rss_mib"] > 0
     (f,) = data["filter"]
     assert f["K"] == 2 and f["b0_solves_per_s"] > 0 and f["b_pos_solves_per_s"] > 0
-    assert data["backend"] and data["jax"] and data["compare"] is None
+    assert data["backend"] and data["jax"] and data["compare"] == []
     assert "M steps/s" in capsys.readouterr().out
 
 
@@ -28,4 +28,7 @@ def test_cbfpy_comparison_agrees():
     pytest.importorskip("cbfpy")
     with jax.numpy_rank_promotion("allow"):  # qpax relies on implicit rank promotion
         row = bench.bench_cbfpy(batch=64, repeats=1)
-    assert row["compared"] > 0 and row["max_abs_diff"] < 0.05  # cbfpy's solver_tol is 1e-3
+    for backend in bench.CBFPY_BACKENDS:  # (cbfpy's solver_tol is 1e-3)
+        if f"cbfpy_{backend}_error" not in row:
+            assert row[f"cbfpy_{backend}_compared"] > 0
+            assert row[f"cbfpy_{backend}_max_abs_diff"] < 0.05
