@@ -99,9 +99,9 @@ def bench_cbfpy(batch: int, repeats: int, k: int = 2) -> dict | None:
     Gj, offj = jnp.asarray(G, z.dtype), jnp.asarray(offset, z.dtype)
 
     class _Config(CBFConfig):  # single integrator, K affine barriers h(z) = G z + offset
-        def __init__(self, backend):
-            super().__init__(n=2, m=2, u_min=-jnp.ones(2), u_max=jnp.ones(2), relax_qp=False,
-                             backend=backend)
+        def __init__(self, backend):  # (elastiqp has only the l1-relaxed form)
+            super().__init__(n=2, m=2, u_min=-jnp.ones(2), u_max=jnp.ones(2),
+                             relax_qp=backend == "elastiqp", backend=backend)
 
         def f(self, z):
             return jnp.zeros_like(z)
@@ -125,6 +125,7 @@ def bench_cbfpy(batch: int, repeats: int, k: int = 2) -> dict | None:
             out[f"cbfpy_{backend}_error"] = f"{type(e).__name__}: {e}"
             continue
         out[f"cbfpy_{backend}_solves_per_s"] = batch / _timed(theirs, z, u_nom, repeats=repeats)
+        # (compared where ours is feasible: a relaxed QP answers the infeasible ones too)
         both = np.asarray(res.feasible) & np.all(np.isfinite(u_theirs), -1)
         out[f"cbfpy_{backend}_compared"] = int(both.sum())
         out[f"cbfpy_{backend}_max_abs_diff"] = float(
