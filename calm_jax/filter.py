@@ -452,6 +452,7 @@ class _Round(NamedTuple):
     W: jax.Array  # (k,) int32 rows in the working set
     group: jax.Array  # () the round's winner (QP phase: for the live recomputation)
     index: jax.Array
+    mu: jax.Array  # () QP: the multiplier of the winner's projection row (min-max: unused)
     u: jax.Array  # (2,) QP: the round's solution; min-max: the least violating one so far
     worst: jax.Array  # () min-max: the worst raw violation of every row at u
     badness: jax.Array  # (K,) how binding each row is at the round's solution (for the swap)
@@ -518,11 +519,12 @@ def _qp_phase(rows, box, u_nom, v, W0, box_ok, rtol, projection_steps, max_round
         violated = slack < -tol
         optimal = ~jnp.any(violated)
         done = optimal | jnp.any(violated & _members(W, rows.c.shape[0]))
-        return _Round(W, group, index, u, s.worst, -slack, violated, s.n_keep, done, optimal,
-                      s.rounds + 1)
+        return _Round(W, group, index, mu_k, u, s.worst, -slack, violated, s.n_keep, done,
+                      optimal, s.rounds + 1)
 
     K = rows.c.shape[0]
-    init = _Round(W0, zero, zero, jnp.clip(u_nom, -v, v), jnp.zeros((), u_nom.dtype),
+    init = _Round(W0, zero, zero, jnp.zeros((), u_nom.dtype), jnp.clip(u_nom, -v, v),
+                  jnp.zeros((), u_nom.dtype),
                   jnp.zeros((K,), u_nom.dtype), jnp.zeros((K,), bool), jnp.asarray(2, jnp.int32),
                   box_ok, box_ok, zero)
     return _rounds(solve, init, max_rounds)
@@ -555,10 +557,12 @@ def _minmax_phase(rows, u0, v, W0, skip, rtol, max_rounds):
         n_keep = jnp.minimum(jnp.sum(in_w & (raw >= t_w - tol)), W.shape[0] - 1).astype(jnp.int32)
         worst = jnp.max(raw)
         better = done | (worst < s.worst)
-        return _Round(W, group, index, jnp.where(better, u, s.u), jnp.where(better, worst, s.worst),
-                      raw, violated, n_keep, done, done, s.rounds + 1)
+        return _Round(W, group, index, s.mu, jnp.where(better, u, s.u),
+                      jnp.where(better, worst, s.worst), raw, violated, n_keep, done, done,
+                      s.rounds + 1)
 
-    init = _Round(W0, zero, zero, u0, jnp.asarray(jnp.inf, u0.dtype), jnp.zeros((K,), u0.dtype),
+    init = _Round(W0, zero, zero, jnp.zeros((), u0.dtype), u0, jnp.asarray(jnp.inf, u0.dtype),
+                  jnp.zeros((K,), u0.dtype),
                   jnp.zeros((K,), bool), zero, skip, skip, zero)
     return _rounds(solve, init, max_rounds)
 
@@ -672,9 +676,7 @@ def safety_filter(
     mm = _minmax_phase(mm_rows, qp.u, f_v, W0_mm, qp.certified, rtol, max_rounds)
 
     live = _take_rows(rows, qp.W)
-    row = _Rows(*(_pick(x, jnp.minimum(qp.index, k - 1)) for x in live))
-    mu_k = _multipliers(row, u_nom[0], u_nom[1], projection_steps)
-    u_qp = _qp_point(qp.group, qp.index, live, _with_box(live, box), u_nom, v, mu_k)
+    u_qp = _qp_point(qp.group, qp.index, live, _with_box(live, box), u_nom, v, qp.mu)
     u = jnp.where(box_ok, jnp.clip(u_nom, -v, v), jnp.where(qp.certified, u_qp, mm.u))
 
     # Truthful flags: every unmasked row against the returned u.

@@ -287,7 +287,11 @@ def _check_contract(out, inst, rtol):
         assert out.violation == 0
     else:
         assert out.violation > 0
-        assert np.isclose(out.violation, np.max(-slack), rtol=1e-3 if rtol > 1e-8 else 1e-9)
+        # (up to the rounding of the slack itself: the least-violating input can sit where
+        # c and G u nearly cancel, e.g. a violation of 1e-4 from 10 - 1e5 u_1 in float32)
+        eps = 1e-6 if rtol > 1e-8 else 1e-15
+        assert np.isclose(out.violation, np.max(-slack), rtol=1e-3 if rtol > 1e-8 else 1e-9,
+                          atol=8 * eps * np.max(scale))
 
 
 @settings(max_examples=150, deadline=None)
