@@ -433,13 +433,10 @@ def _minmax_candidates(m, v):
     return cands
 
 
-def _take_candidate(groups, group, index):
-    """``(cx, cy)`` of candidate ``(group, index)`` by one-hot sums -> ``(2,)``."""
-    u = [0.0, 0.0]
-    for g, (cx, cy) in enumerate(groups):
-        hot = (group == g) & (_flat_index(cx.shape, jnp.int32, 0) == index)
-        u = [u[0] + jnp.sum(jnp.where(hot, cx, 0.0)), u[1] + jnp.sum(jnp.where(hot, cy, 0.0))]
-    return jnp.stack(u)
+def _take_candidate(cx, cy, index):
+    """``(cx[index], cy[index])`` of flat candidate arrays by one-hot sums -> ``(2,)``."""
+    hot = jnp.arange(cx.shape[0]) == index
+    return jnp.stack([jnp.sum(jnp.where(hot, cx, 0.0)), jnp.sum(jnp.where(hot, cy, 0.0))])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -544,10 +541,10 @@ def _minmax_phase(rows, u0, v, W0, skip, rtol, max_rounds):
         groups = _minmax_candidates((rw.gx * common, rw.gy * common, rw.c * common,
                                      rw.b * common), v)
         # one flat array: one evaluation to trace and compile (this phase runs rarely)
-        flat = [(jnp.concatenate([jnp.ravel(g[0]) for g in groups]),
-                 jnp.concatenate([jnp.ravel(g[1]) for g in groups]))]
-        group, index = _select(flat, rw, f_u, v, rtol, minmax=True)
-        u = jnp.clip(_take_candidate(flat, group, index), -v, v)
+        cx = jnp.concatenate([jnp.ravel(g[0]) for g in groups])
+        cy = jnp.concatenate([jnp.ravel(g[1]) for g in groups])
+        group, index = _select([(cx, cy)], rw, f_u, v, rtol, minmax=True)
+        u = jnp.clip(_take_candidate(cx, cy, index), -v, v)
         slack, tol = _norm_slack(rows, u, rtol)
         raw, tol = -slack * rows.scale, tol * rows.scale
         in_w = _members(W, K)
