@@ -305,6 +305,27 @@ def _pick(x, i):
     return jnp.sum(jnp.where(jnp.arange(x.shape[0]) == i, x, 0.0))
 
 
+RANK_TOP_MAX = 64
+"""Row counts up to this pick their largest entries by pairwise ranks (O(K^2) compares, one
+fusion); larger ones use ``lax.top_k``. On CPU ``lax.top_k`` of 5 of 12 rows is a full sort:
+1.7 us per robot-step, 40 % of the filter's cost in the Gap R2 rollout."""
+
+
+def _top(key, k):
+    """Indices of the ``k`` largest entries of ``key`` ``(K,)``, largest first, ties to the
+    lower index (as ``lax.top_k``); -> ``(k,)`` int32."""
+    n = key.shape[0]
+    if n > RANK_TOP_MAX:
+        return jax.lax.top_k(key, k)[1].astype(jnp.int32)
+    key = jnp.where(jnp.isnan(key), -jnp.inf, key)
+    i = np.arange(n)
+    ahead = (key[None, :] > key[:, None]) | ((key[None, :] == key[:, None])
+                                              & (i[None, :] < i[:, None]))
+    rank = jnp.sum(ahead, 1)  # (K,) position of each row in descending order
+    at = rank[None, :] == np.arange(k)[:, None]  # (k, K)
+    return jnp.sum(jnp.where(at, i[None, :], 0), 1).astype(jnp.int32)
+
+
 def _take_rows(rows, W):
     """Rows ``W`` (``(k,)`` int) of ``rows`` (fields ``(K,)``) by one-hot sums (no gather)."""
     hot = W[:, None] == jnp.arange(rows.c.shape[0])[None, :]
@@ -486,7 +507,7 @@ def _swap(s: _Round):
     pos = jnp.maximum(s.badness, 0.0)
     key = jnp.where(s.violated, 2.0 + pos / (1.0 + pos), 0.0)
     key = jnp.maximum(key, jnp.max(jnp.where(hot, slot_key[:, None], 0.0), 0))
-    return jax.lax.top_k(key, k)[1].astype(jnp.int32)
+    return _top(key, k)
 
 
 def _rounds(solve, init, max_rounds):
@@ -660,7 +681,7 @@ def safety_filter(
     u_box = jnp.clip(f_u, -f_v, f_v)
     slack0 = _norm_slack(f_rows, u_box, rtol)[0]
     box_ok = jnp.all(slack0 >= 0)  # clip(u_nom) minimises over the box: then it is the optimum
-    W0 = jax.lax.top_k(-slack0, k)[1].astype(jnp.int32)  # the rows most violated at clip(u_nom)
+    W0 = _top(-slack0, k)  # the rows most violated at clip(u_nom)
     qp = _qp_phase(f_rows, f_box, f_u, f_v, W0, box_ok, rtol, projection_steps, max_rounds)
     # A constant row (G = 0, b = 0) only floors the worst violation: any minimiser of the other
     # rows' worst violation minimises it too. The min-max phase sees it as a copy of the row most
@@ -668,7 +689,7 @@ def safety_filter(
     # which a working set can cycle).
     constant = (f_rows.g_norm == 0) & (f_rows.b == 0)
     raw0 = jnp.where(constant, -jnp.inf, -_norm_slack(f_rows, qp.u, rtol)[0] * f_rows.scale)
-    W0_mm = jax.lax.top_k(raw0, min(n_rows, k + MINMAX_EXTRA))[1].astype(jnp.int32)
+    W0_mm = _top(raw0, min(n_rows, k + MINMAX_EXTRA))
     mm_rows = _Rows(*(jnp.where(constant, _pick(x, W0_mm[0]), x) for x in f_rows))
     mm = _minmax_phase(mm_rows, qp.u, f_v, W0_mm, qp.certified, rtol, max_rounds)
 
