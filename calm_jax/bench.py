@@ -12,6 +12,7 @@ import resource
 import statistics
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -20,7 +21,7 @@ import numpy as np
 from calm_jax import config as C
 from calm_jax import sweep
 from calm_jax.filter import safety_filter
-from calm_jax.results import write_json
+from calm_jax.results import check_output_dir, write_json
 
 
 def peak_rss_mib() -> float:
@@ -175,6 +176,8 @@ def main(argv=None) -> None:
                          "same half-plane filters, K as --filter-k")
     ap.add_argument("--json", default=None, help="write all figures to this JSON file")
     a = ap.parse_args(argv)
+    if a.json:
+        check_output_dir(Path(a.json).parent, "calm-jax-bench")
     sweep.enable_host_devices()  # (no compilation cache: compile times are measured)
     rows, frows, trows = [], [], []
     if a.tables:

@@ -39,7 +39,11 @@ def run_job(cfg: DictConfig) -> dict:
             f"seed{i}_{k}": v for i, r in enumerate(res.records) for k, v in r.items()}
         results.write_npz(out / "records.npz", recs)
     m = res.metrics
-    brief = {k: m.get(k) for k in ("reached_goal", "collided", "c_eff", "t_goal")}
+    keys = ("reached_goal", "collided", "c_eff", "t_goal", "certified")
+    if "summary" in m:  # seeds > 1: the means over seeds (rates for the booleans)
+        brief = {k: m["summary"][k]["mean"] for k in keys}
+    else:
+        brief = {k: m.get(k) for k in keys} | {"certificate": m.get("certificate")}
     log.info("%s/%s seed %s: %s -> %s", m["world"], m["robot"], m["seed"], brief,
              out / results.METRICS_FILE)
     return m

@@ -283,6 +283,11 @@ def validate(cfg: Config) -> Config:
         _check(p, lambda: num(sim.deadlock_time, 0, math.inf)
                and 1 <= round(sim.deadlock_time / sim.dt) <= 10**6, "sim.deadlock_time",
                sim.deadlock_time, f"must be finite and 1 to 10^6 steps of sim.dt = {sim.dt!r}")
+        # (the discrete-time step of the guarantee: h(x + dt u) >= (1 - gamma dt) h(x))
+        _check(p, lambda: not pos(r.gamma, 1e6) or r.gamma * sim.dt < 1, "robot.gamma", r.gamma,
+               f"robot.gamma * sim.dt = {r.gamma!r} * {sim.dt!r} must be < 1 (the CBF "
+               "condition of one Euler step, h(x + dt u) >= (1 - gamma dt) h(x), allows "
+               "h < 0 otherwise)")
     _check(p, integer(sim.working_set, 3, 4096), "sim.working_set", sim.working_set,
            "must be an integer in [3, 4096]")
     _check(p, num(sim.deadlock_progress, 0, 1e3, lo_open=False), "sim.deadlock_progress",

@@ -3,7 +3,7 @@ parameters, in a constrained parametrisation, for tuning with optax.
 
 Parameters theta (unconstrained reals) map to the filter's parameters so that the guarantee's
 preconditions hold by construction:
-    gamma     = softplus(theta.gamma)                         > 0
+    gamma     = GAMMA_DT_MAX / dt * sigmoid(theta.gamma)      in (0, 1 / dt)   (gamma dt < 1)
     eps_scale = 1 + softplus(theta.eps_scale)                 >= 1   (P1 is kept)
     v_maxs    = cumsum(softplus(theta.v_steps))               > 0, non-decreasing (Def. 3)
     gain      = softplus(theta.gain)                          > 0
@@ -28,25 +28,33 @@ import jax.numpy as jnp
 
 from calm_jax.rollout import RunParams, Static, rollout
 
+GAMMA_DT_MAX = 0.999
+"""Upper bound of gamma dt in the parametrisation (the discrete-time condition gamma dt < 1
+of the guarantee, with room for float32 rounding of the sigmoid at 1)."""
+
 
 def _softplus_inv(y):
     return y + jnp.log(-jnp.expm1(-y))
 
 
-def init_theta(p: RunParams) -> dict:
-    """theta reproducing the (unbatched) parameters p; v_maxs must be non-decreasing."""
+def init_theta(p: RunParams, dt: float) -> dict:
+    """theta reproducing the (unbatched) parameters p at time step dt; v_maxs must be
+    non-decreasing and gamma dt < GAMMA_DT_MAX."""
     v = p.supervisor.v_maxs
     steps = jnp.concatenate([v[:1], jnp.diff(v)])
-    return {"gamma": _softplus_inv(p.gamma), "eps_scale": _softplus_inv(
+    q = p.gamma * dt / GAMMA_DT_MAX
+    return {"gamma": jnp.log(q) - jnp.log1p(-q), "eps_scale": _softplus_inv(
         jnp.maximum(p.eps_scale - 1.0, 1e-6)), "v_steps": _softplus_inv(
         jnp.maximum(steps, 1e-6)), "gain": _softplus_inv(p.gain)}
 
 
-def apply_theta(p: RunParams, theta: dict) -> RunParams:
-    """Parameters p with gamma, eps_scale, v_maxs and gain taken from theta (see module doc)."""
+def apply_theta(p: RunParams, theta: dict, dt: float) -> RunParams:
+    """Parameters p with gamma, eps_scale, v_maxs and gain taken from theta (see module doc)
+    for time step dt."""
     sp = jax.nn.softplus
     sup = dataclasses.replace(p.supervisor, v_maxs=jnp.cumsum(sp(theta["v_steps"])))
-    return dataclasses.replace(p, gamma=sp(theta["gamma"]), eps_scale=1.0 + sp(
+    gamma = GAMMA_DT_MAX / dt * jax.nn.sigmoid(theta["gamma"])
+    return dataclasses.replace(p, gamma=gamma, eps_scale=1.0 + sp(
         theta["eps_scale"]), gain=sp(theta["gain"]), supervisor=sup)
 
 
@@ -55,7 +63,7 @@ def batch_metrics(theta, worlds, tables, params: RunParams, st: Static) -> dict:
     st = dataclasses.replace(st, early_exit=False)  # reverse mode needs the fixed-length scan
 
     def one(p):
-        return rollout(worlds, tables, apply_theta(p, theta), st)[0]
+        return rollout(worlds, tables, apply_theta(p, theta, st.dt), st)[0]
 
     return jax.vmap(one)(params)
 

@@ -17,7 +17,7 @@ import numpy as np
 from calm_jax import config as C
 from calm_jax import plots, sweep
 from calm_jax.perception import Perception
-from calm_jax.results import write_atomic, write_json
+from calm_jax.results import check_output_dir, write_atomic, write_json
 from calm_jax.world import build_world
 
 EXPERIMENTS = ("e1", "e2", "e3")
@@ -102,7 +102,9 @@ def table_e1(out, e1):
     keys = [("c_eff [m]", "c_eff", 1), ("% CBF", "cbf_active_frac", 100),
             ("mean ‖Δu‖ per intervention", "mean_intervention", 1),
             ("reached goal (of 3)", "reached_goal", None), ("collisions", "collided", None),
-            ("t_goal [s]", "t_goal", 1), ("min true h [m]", "min_true_h", 1)]
+            ("t_goal [s]", "t_goal", 1), ("min true h [m]", "min_true_h", 1),
+            ("certified (of 3)", "certified", None),
+            ("preconditions that failed", "certificate", "names")]
     rows, paper = [], []
     for label, key, scale in keys:
         row = [label]
@@ -112,6 +114,8 @@ def table_e1(out, e1):
                 vals = [m[key] for m in ms]
                 if scale is None:
                     row.append(int(sum(bool(v) for v in vals)))
+                elif scale == "names":  # every precondition that failed in some seed
+                    row.append(", ".join(sorted({n for v in vals for n in v})) or "none")
                 elif key == "min_true_h":
                     row.append(min(vals))
                 else:
@@ -191,8 +195,7 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default="calm_jax_results", help="output folder")
     a = ap.parse_args(argv)
     sweep.setup_process()
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_dir(a.out, "calm-jax-reproduce")
     t0 = time.perf_counter()
     say = sweep.default_progress
     jobs = []
@@ -236,6 +239,12 @@ def main(argv=None) -> None:
               f"{run_s:.1f} s for the runs, "
               f"{total:.1f} s in all. Paper values are shown beside ours; see README "
               "'Reproduction' for how our model differs.", ""]
+    ok = [m for m in all_metrics if "certified" in m]
+    report += [f"Certificates (README 'Certificates'): {sum(m['certified'] for m in ok)} of "
+               f"{len(ok)} runs certified. The defaults use untruncated Gaussian noise "
+               "(`noise_truncated` fails), and R2's lower levels read percentile envelopes "
+               "(`beta_100` fails): these runs take the paper's risks, outside the guarantee.",
+               ""]
     for t in tables:
         report += [t, ""]
     for p in figs:

@@ -6,12 +6,28 @@ from __future__ import annotations
 import io
 import json
 import os
+import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
 METRICS_FILE = "metrics.json"
+
+
+def check_output_dir(path: str | os.PathLike, prog: str) -> Path:
+    """Create the output folder ``path`` and prove it writable (a temporary file) before any
+    work starts; on failure print one line naming ``prog`` and the path and exit with code 2."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as e:
+        print(f"{prog}: cannot write to the output folder {str(path)!r}: "
+              f"{e.strerror or e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    return path
 
 
 def write_atomic(path: str | os.PathLike, data: bytes) -> Path:

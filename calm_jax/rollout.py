@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from calm_jax import supervisor as sup
 from calm_jax._math import safe_norm, value_at_min
 from calm_jax.barrier import barrier_terms
+from calm_jax.certificate import failed_bits
 from calm_jax.filter import safety_filter
 from calm_jax.lipschitz import LipschitzTables, envelope
 from calm_jax.margin import constraint_rows, margin_coefficients, robust_barrier, safety_margin
@@ -35,6 +36,7 @@ ROBOTS = {"r0": R0, "r1": R1, "r2": R2}
 # status bits of a run (metrics "status")
 STATUS_REACHED, STATUS_DEADLOCK, STATUS_COLLIDED = 1, 2, 4
 STATUS_INFEASIBLE, STATUS_NONFINITE, STATUS_UNCOVERED = 8, 16, 32
+STATUS_PERCENTILE = 64  # some step used Lipschitz constants below beta = 100
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +46,8 @@ class RunParams:
     variant () int32: R0, R1 or R2. seed () int32: the run's key is fold_in(key(0), seed).
     world_index () int32 into the stacked worlds. gamma (): alpha(h) = gamma h. eps_scale ():
     multiplies the error radius (>= 1 keeps P1). gain (): nominal controller gain.
+    tables_certified () bool: the world's constants and tables were built certified (only
+    read by the run's certificate).
     """
 
     variant: jax.Array
@@ -54,6 +58,7 @@ class RunParams:
     gain: jax.Array
     perception: Perception
     supervisor: sup.SupervisorParams
+    tables_certified: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -214,7 +219,8 @@ def step(carry: Carry, key, world: World, tables: LipschitzTables, p: RunParams,
         alive,
         _int(reached) * STATUS_REACHED | _int(deadlocked & ~reached) * STATUS_DEADLOCK
         | _int(h_true < 0) * STATUS_COLLIDED | _int(~out["feasible"]) * STATUS_INFEASIBLE
-        | _int(~finite) * STATUS_NONFINITE | _int(~out["covered"]) * STATUS_UNCOVERED, 0)
+        | _int(~finite) * STATUS_NONFINITE | _int(~out["covered"]) * STATUS_UNCOVERED
+        | _int(out["beta"] < 100.0) * STATUS_PERCENTILE, 0)
     done = carry.done | reached | deadlocked | ~finite
     dist = safe_norm(carry.x - out["x_hat"])
     # P1 up to the rounding of the positions themselves (an error truncated exactly at eps
@@ -259,7 +265,7 @@ def rollout(worlds: World, tables: LipschitzTables, p: RunParams, st: Static):
     init = init_carry(world, p)
     if st.record or not st.early_exit:
         carry, recs = jax.lax.scan(lambda c, _: body(c), init, None, length=st.n_steps)
-        return summarize(carry, world, st), recs
+        return summarize(carry, world, p, st), recs
 
     def block(c):
         return jax.lax.scan(lambda c, _: (body(c)[0], None), c, None, length=EXIT_BLOCK)[0]
@@ -272,10 +278,24 @@ def rollout(worlds: World, tables: LipschitzTables, p: RunParams, st: Static):
         soft_time=carry.soft_time + left * _soft_time_rate(route_progress(carry.x, world.route),
                                                            world),
         soft_violation=carry.soft_violation + left * _soft_violation_rate(h))
-    return summarize(carry, world, st), None
+    return summarize(carry, world, p, st), None
 
 
-def summarize(c: Carry, world: World, st: Static) -> dict:
+def certificate(c: Carry, p: RunParams, st: Static) -> jax.Array:
+    """The run's certificate bitmask (:mod:`calm_jax.certificate`; 0: the guarantee covers the
+    run) from its final carry and parameters; -> () int32."""
+    def clear(bit):
+        return (c.status & bit) == 0
+
+    return failed_bits(
+        noise_truncated=p.perception.noise_trunc <= p.perception.confidence,
+        eps_scale=p.eps_scale >= 1.0, p1=c.n_p1 == 0, lipschitz_certified=p.tables_certified,
+        beta_100=clear(STATUS_PERCENTILE), window_covered=clear(STATUS_UNCOVERED),
+        feasible=c.n_infeasible == 0, discrete_time=p.gamma * st.dt < 1.0,
+        finite=clear(STATUS_NONFINITE))
+
+
+def summarize(c: Carry, world: World, p: RunParams, st: Static) -> dict:
     """Per-run metrics (DESIGN §5 keys) from the final carry; array-valued."""
     reached = (c.status & STATUS_REACHED) > 0
     h_all = barrier_terms(c.x, world)[0]
@@ -284,6 +304,7 @@ def summarize(c: Carry, world: World, st: Static) -> dict:
     w_stuck = min_opening(at, world.centers[i], world.radii[i], world.centers[j], world.radii[j])
     w = jnp.where(reached, c.min_traversed, w_stuck)
     n = jnp.maximum(c.n_steps, 1)
+    bits = certificate(c, p, st)
     return dict(
         reached_goal=reached, collided=c.min_true_h < 0, min_true_h=c.min_true_h,
         c_eff=effective_clearance(w), cbf_active_frac=c.n_active / n,
@@ -293,7 +314,8 @@ def summarize(c: Carry, world: World, st: Static) -> dict:
         p1_violation_frac=c.n_p1 / n, mean_margin=c.sum_margin / n, status=c.status,
         deadlocked=(c.status & STATUS_DEADLOCK) > 0, steps=c.n_steps,
         final_progress=route_progress(c.x, world.route) / route_length(world.route),
-        soft_time=c.soft_time, soft_violation=c.soft_violation,
+        soft_time=c.soft_time, soft_violation=c.soft_violation, certificate=bits,
+        certified=bits == 0,
     )
 
 

@@ -45,15 +45,23 @@ from calm_jax import config as C
 from calm_jax import sweep
 from calm_jax.bench import peak_rss_mib
 from calm_jax.lipschitz import LipschitzTables, build_tables, window_size
-from calm_jax.results import write_atomic, write_json
+from calm_jax.results import check_output_dir, write_atomic, write_json
 from calm_jax.rollout import batch_rollout
-from calm_jax.world import World, narrowest_opening, random_cluttered_world, stack_worlds
+from calm_jax.stats import wilson_interval
+from calm_jax.world import (
+    World,
+    narrowest_opening,
+    random_cluttered_world,
+    random_world_problems,
+    stack_worlds,
+)
 
 CSV_FILE, SUMMARY_FILE, FIGURE_FILE = "runs.csv", "summary.json", "study.png"
 ID_COLUMNS = ("world_seed", "robot", "noise_seed", "narrowest_opening")
-EXTRA_COLUMNS = ("status", "final_progress", "mean_margin")
+EXTRA_COLUMNS = ("status", "certificate", "final_progress", "mean_margin")
 COLUMNS = ID_COLUMNS + sweep.METRIC_KEYS + EXTRA_COLUMNS
-"""Columns of runs.csv (status: '|'-joined status names of sweep.STATUS_NAMES, or timeout)."""
+"""Columns of runs.csv (status: '|'-joined status names of sweep.STATUS_NAMES, or timeout;
+certificate: '|'-joined names of the failed preconditions, empty when certified)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,17 +83,6 @@ def study_runs(sc: C.StudyConf) -> list[Run]:
             for r in sc.robots:
                 out.append(Run(i, sc.world_seed + i, sc.seed + i * sc.seeds_per_world + s, r))
     return out[:sc.n]
-
-
-def wilson_interval(k: int, n: int, z: float = 1.96) -> list[float] | None:
-    """Wilson score interval of a binomial proportion k / n (95% for z = 1.96)."""
-    if n == 0:
-        return None
-    p = k / n
-    den = 1 + z * z / n
-    mid = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return [max(0.0, mid - half), min(1.0, mid + half)]
 
 
 @functools.cache
@@ -131,8 +128,10 @@ def _check_study(cfg: C.Config, sc: C.StudyConf) -> None:
     bad = [r for r in sc.robots if r not in C.ROBOT_NAMES]
     if not sc.robots or bad:
         p.append(f"study.robots = {list(sc.robots)!r}: a non-empty list of {list(C.ROBOT_NAMES)}")
-    if not (math.isfinite(sc.min_opening) and sc.min_opening > 0):
-        p.append(f"study.min_opening = {sc.min_opening!r}: must be finite and > 0")
+    if not (isinstance(sc.min_opening, (int, float)) and math.isfinite(sc.min_opening)):
+        p.append(f"study.min_opening = {sc.min_opening!r}: must be a finite number")
+    elif not p:  # settings for which no random world exists, whatever its seed
+        p += [f"study.{q}" for q in random_world_problems(sc.min_opening, sc.n_obstacles)]
     if p:
         raise C.ConfigError(p)
 
@@ -173,19 +172,20 @@ def run_study(cfg: C.Config, sc: C.StudyConf | None = None, *,
         f"{len(sc.robots)} robots ({', '.join(sc.robots)}), horizon {base.sim.horizon} s, "
         f"{chunk_worlds} worlds ({chunk_runs} runs) per chunk, n_pairs {wc.n_pairs}")
     rows: list[dict] = []
+    failed_reasons: dict[int, str] = {}  # world seed -> why no world was built
     t_worlds = t_tables = t_roll = 0.0
     done = 0
     t_loop = time.perf_counter()
     for c0 in range(0, n_worlds, chunk_worlds):
         ids = list(range(c0, min(c0 + chunk_worlds, n_worlds)))
         t0 = time.perf_counter()
-        worlds, narrow, failed = {}, {}, {}
+        worlds, narrow = {}, {}
         for i in ids:
             try:
                 w = random_cluttered_world(sc.world_seed + i, **world_kw)
                 worlds[i], narrow[i] = w, narrowest_opening(w)
             except ValueError as e:  # no valid world for this seed: its runs are reported
-                failed[i] = str(e)
+                failed_reasons[sc.world_seed + i] = str(e)
         t1 = time.perf_counter()
         t_worlds += t1 - t0
         chunk = [r for r in runs if r.world in ids]
@@ -233,7 +233,9 @@ def run_study(cfg: C.Config, sc: C.StudyConf | None = None, *,
     timing = {"wall_s": wall, "worlds_s": t_worlds, "tables_s": t_tables, "rollouts_s": t_roll,
               "runs_per_s": len(runs) / wall, "peak_rss_mib": peak_rss_mib(),
               "compiles": sweep.compile_count(), "backend": jax.default_backend()}
-    return {"rows": rows, "summary": summarize(rows, sc, base, timing)}
+    summary = summarize(rows, sc, base, timing)
+    summary["failed_reasons"] = {str(k): v for k, v in list(failed_reasons.items())[:10]}
+    return {"rows": rows, "summary": summary}
 
 
 def summarize(rows: list[dict], sc: C.StudyConf, base: C.Config, timing: dict) -> dict:
@@ -246,6 +248,8 @@ def summarize(rows: list[dict], sc: C.StudyConf, base: C.Config, timing: dict) -
         entry = {"runs": n}
         for name, hit in (("reached_goal", lambda r: r["reached_goal"]),
                           ("collided", lambda r: r["collided"]),
+                          ("certified", lambda r: r["certified"]),
+                          ("certified_and_collided", lambda r: r["certified"] and r["collided"]),
                           ("deadlocked", lambda r: "deadlocked" in r["status"]),
                           ("timeout", lambda r: "timeout" in r["status"])):
             k = sum(1 for r in rr if hit(r))
@@ -353,8 +357,8 @@ def _main_app(cfg) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     c = C.to_config(cfg)
-    out = Path(c.study.out) if c.study is not None and c.study.out else \
-        Path(HydraConfig.get().runtime.output_dir)
+    out = check_output_dir(c.study.out if c.study is not None and c.study.out else
+                           HydraConfig.get().runtime.output_dir, "calm_jax.study")
     try:
         result = run_study(c)
     except C.ConfigError as e:
@@ -364,15 +368,25 @@ def _main_app(cfg) -> None:
     paths = write_study(result, out, figure=c.study.figure)
     s = result["summary"]
     for robot, e in s["robots"].items():
-        g, col = e["reached_goal"], e["collided"]
+        g, col, cert = e["reached_goal"], e["collided"], e["certified"]
         ce = e["metrics"].get("c_eff", {})
         print(f"{robot}: {e['runs']} runs, goal {g['count']} ({100 * (g['rate'] or 0):.1f}%, "
-              f"95% {g['wilson95']}), collisions {col['count']}, c_eff mean "
-              f"{ce.get('mean')}", file=sys.stderr)
+              f"95% {g['wilson95']}), collisions {col['count']}, certified {cert['count']} "
+              f"(95% {cert['wilson95']}; collided while certified: "
+              f"{e['certified_and_collided']['count']}), c_eff mean {ce.get('mean')}",
+              file=sys.stderr)
     t = s["timing"]
     print(f"wall {t['wall_s']:.1f} s, {t['runs_per_s']:.1f} runs/s, peak RSS "
           f"{t['peak_rss_mib']:.0f} MiB; wrote {', '.join(str(p) for p in paths.values())}",
           file=sys.stderr)
+    if s["failed_worlds"]:
+        first = "; ".join(f"world {k}: {v}" for k, v in list(s["failed_reasons"].items())[:3])
+        print(f"calm_jax.study: {len(s['failed_worlds'])} of {s['worlds']} worlds could not be "
+              f"built (their runs are 'world_failed' in runs.csv); first reasons: {first}",
+              file=sys.stderr)
+    if all(e["runs"] == 0 for e in s["robots"].values()):
+        print("calm_jax.study: error: no run could run (every world failed)", file=sys.stderr)
+        sys.exit(1)
 
 
 def main(argv: list[str] | None = None) -> None:

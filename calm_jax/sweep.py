@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from calm_jax import config as C
+from calm_jax.certificate import failed_names
 from calm_jax.lipschitz import build_tables, stack_tables, window_size
 from calm_jax.perception import Perception
 from calm_jax.rollout import (
@@ -31,6 +32,7 @@ from calm_jax.rollout import (
     STATUS_DEADLOCK,
     STATUS_INFEASIBLE,
     STATUS_NONFINITE,
+    STATUS_PERCENTILE,
     STATUS_REACHED,
     STATUS_UNCOVERED,
     TRACES,
@@ -38,17 +40,22 @@ from calm_jax.rollout import (
     Static,
     batch_rollout,
 )
+from calm_jax.stats import wilson_interval
 from calm_jax.supervisor import SupervisorParams
 from calm_jax.world import World, build_world, pad_world, stack_worlds
 
 METRIC_KEYS = ("reached_goal", "collided", "min_true_h", "c_eff", "cbf_active_frac",
                "mean_intervention", "t_goal", "n_switches", "mean_beta", "infeasible_steps",
-               "p1_violation_frac")
-"""The per-run metrics of DESIGN §5 (plus identifying fields added per job)."""
+               "p1_violation_frac", "certified")
+"""The per-run metrics of DESIGN §5 and ``certified`` (plus identifying fields added per job, and
+``certificate``: the names of the guarantee's preconditions that failed)."""
+PROPORTIONS = ("reached_goal", "collided", "certified")
+"""Boolean metrics: their seed summary is a rate with a Wilson interval."""
 
 STATUS_NAMES = {STATUS_REACHED: "reached", STATUS_DEADLOCK: "deadlocked",
                 STATUS_COLLIDED: "collided", STATUS_INFEASIBLE: "infeasible_steps",
-                STATUS_NONFINITE: "nonfinite", STATUS_UNCOVERED: "window_uncovered"}
+                STATUS_NONFINITE: "nonfinite", STATUS_UNCOVERED: "window_uncovered",
+                STATUS_PERCENTILE: "below_beta_100"}
 
 MAX_CHUNK = 4096
 """Runs per compiled call; larger groups run in chunks of this size (padded, no recompile)."""
@@ -118,7 +125,8 @@ def run_params(cfg: C.Config, seed: int, world_index: int) -> RunParams:
                               f32(pe.confidence), f32(pe.noise_trunc)),
         supervisor=SupervisorParams(
             betas=f32(s.betas), v_maxs=f32(s.v_maxs), window=i32(s.T), hold=i32(s.T_hold),
-            eta_rel=f32(s.eta_rel), eta_up=f32(s.eta_up), h_rel=f32(s.h_rel), h_up=f32(s.h_up)))
+            eta_rel=f32(s.eta_rel), eta_up=f32(s.eta_up), h_rel=f32(s.h_rel), h_up=f32(s.h_up)),
+        tables_certified=np.asarray(bool(cfg.world.certified)))
 
 
 def half_width(cfg: C.Config) -> float:
@@ -154,8 +162,9 @@ def identifying_fields(cfg: C.Config) -> dict:
 
 
 def run_metrics(m: dict, i: int) -> dict:
-    """Python metrics of run i of a batch (DESIGN §5 keys plus status names)."""
+    """Python metrics of run i of a batch (DESIGN §5 keys, the certificate, status names)."""
     out = {k: _to_python(m[k][i]) for k in METRIC_KEYS}
+    out["certificate"] = failed_names(m["certificate"][i])
     status = int(m["status"][i])
     out["status"] = [n for bit, n in STATUS_NAMES.items() if status & bit] or ["timeout"]
     out["final_progress"] = _to_python(m["final_progress"][i])
@@ -164,13 +173,18 @@ def run_metrics(m: dict, i: int) -> dict:
 
 
 def seed_summary(rows: list[dict]) -> dict:
-    """Mean and 95% interval (normal approximation, t for small n) of numeric metrics."""
+    """Mean and 95% interval of every metric over a job's seeds: Wilson for the proportions
+    (:data:`PROPORTIONS`), the normal approximation for the rest."""
     out = {}
     for k in METRIC_KEYS + ("final_progress", "mean_margin"):
         vals = np.array([np.nan if r[k] is None else float(r[k]) for r in rows])
         ok = vals[~np.isnan(vals)]
         if len(ok) == 0:
             out[k] = {"mean": None, "ci95": None, "n": 0}
+            continue
+        if k in PROPORTIONS:
+            out[k] = {"mean": float(ok.mean()), "ci95": wilson_interval(int(ok.sum()), len(ok)),
+                      "n": len(ok)}
             continue
         half = 1.96 * ok.std(ddof=1) / math.sqrt(len(ok)) if len(ok) > 1 else 0.0
         out[k] = {"mean": float(ok.mean()), "ci95": [float(ok.mean() - half),

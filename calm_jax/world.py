@@ -357,6 +357,23 @@ def _gaps_ok(c, r, cs, rs, min_opening):
     return bool(np.all((g < D_ROBOT) | (g >= min_opening)))
 
 
+def random_world_problems(min_opening: float, n_obstacles: int,
+                          n_pinches: int = RANDOM_N_PINCHES) -> list[str]:
+    """Why :func:`random_cluttered_world` can build no world for these settings, whatever the
+    seed (empty if it can): "name = value: reason" per problem."""
+    from calm_jax import planner
+
+    p = []
+    least = D_ROBOT + 2 * planner.PLAN_CLEARANCE
+    if not min_opening >= least:
+        p.append(f"min_opening = {min_opening!r}: must be >= d_robot + 2 * planner clearance = "
+                 f"{least:.3f} m (no route could keep the planner's clearance)")
+    if not n_obstacles >= 2 * n_pinches:
+        p.append(f"n_obstacles = {n_obstacles!r}: must be >= {2 * n_pinches} (the "
+                 f"{n_pinches} pinch pairs across the corridor)")
+    return p
+
+
 def random_cluttered_world(seed: int = 0, *, min_opening: float = 1.75,
                            n_obstacles: int = RANDOM_N_OBSTACLES,
                            n_pinches: int = RANDOM_N_PINCHES,
@@ -382,9 +399,9 @@ def random_cluttered_world(seed: int = 0, *, min_opening: float = 1.75,
     """
     from calm_jax import planner
 
-    if min_opening < D_ROBOT + 2 * planner.PLAN_CLEARANCE:
-        raise ValueError(f"min_opening = {min_opening!r}: must be >= d_robot + 2 * planner "
-                         f"clearance = {D_ROBOT + 2 * planner.PLAN_CLEARANCE:.3f} m")
+    problems = random_world_problems(min_opening, n_obstacles, n_pinches)
+    if problems:
+        raise ValueError("; ".join(problems))
     n_route = planner.N_ROUTE if n_route is None else n_route
     lo, hi = np.asarray(RANDOM_LO), np.asarray(RANDOM_HI)
     start, goal = np.asarray(RANDOM_START), np.asarray(RANDOM_GOAL)

@@ -14,10 +14,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-from pathlib import Path
 
 from calm_jax import config as C
-from calm_jax.results import write_atomic, write_json
+from calm_jax.results import check_output_dir, write_atomic, write_json
 from calm_jax.study import run_study
 
 CASES = (
@@ -36,7 +35,7 @@ def main(argv=None) -> None:
     ap.add_argument("--seeds-per-world", type=int, default=4)
     ap.add_argument("--horizon", type=float, default=40.0)
     a = ap.parse_args(argv)
-    rows, out = [], Path(a.out)
+    rows, out = [], check_output_dir(a.out, "guarantee.py")
     for name, changes, robots, frac in CASES:
         cfg = C.replace(C.Config(), **{**changes, "sim.horizon": a.horizon,
                                        "world.n_pairs": 16})
@@ -52,17 +51,24 @@ def main(argv=None) -> None:
             rows.append({"case": name, "robot": robot, "runs": e["runs"],
                          "collisions": e["collided"]["count"],
                          "collision_rate_wilson95": e["collided"]["wilson95"],
+                         "certified": e["certified"]["count"],
+                         "certified_wilson95": e["certified"]["wilson95"],
+                         "certified_and_collided": e["certified_and_collided"]["count"],
                          "goal_rate": e["reached_goal"]["rate"],
                          "mean_p1_violation_frac": sum(p1[robot]) / len(p1[robot]),
                          "min_true_h": min(r["min_true_h"] for r in res["rows"]
                                            if r["robot"] == robot)})
     write_json(out / "guarantee.json", rows)
-    md = ["| case | robot | runs | collisions (Wilson 95 %) | goal rate | P1 violation "
-          "(steps) | min true h [m] |", "|---|---|---|---|---|---|---|"]
+    md = ["| case | robot | runs | collisions (Wilson 95 %) | certified (Wilson 95 %) | "
+          "certified and collided | goal rate | P1 violation (steps) | min true h [m] |",
+          "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lo, hi = r["collision_rate_wilson95"]
+        clo, chi = r["certified_wilson95"]
         md.append(f"| {r['case']} | {r['robot'].upper()} | {r['runs']} | {r['collisions']} "
-                  f"([{100 * lo:.2f}, {100 * hi:.2f}] %) | {100 * r['goal_rate']:.1f} % | "
+                  f"([{100 * lo:.2f}, {100 * hi:.2f}] %) | {r['certified']} "
+                  f"([{100 * clo:.1f}, {100 * chi:.1f}] %) | {r['certified_and_collided']} | "
+                  f"{100 * r['goal_rate']:.1f} % | "
                   f"{100 * r['mean_p1_violation_frac']:.2f} % | {r['min_true_h']:.3f} |")
     write_atomic(out / "guarantee.md", ("\n".join(md) + "\n").encode())
     print("\n".join(md))

@@ -84,7 +84,7 @@ def main(app) -> None:
     g = sweep.build_group([(i, C.replace(cfg, seed=i)) for i in range(tc.train_seeds)])
     params = sweep.stack_params(g.params)
     p0 = jax.tree.map(lambda a: a[0], params)
-    theta = diff.init_theta(p0)
+    theta = diff.init_theta(p0, g.static.dt)
     vg = diff.value_and_grad(g.static)
     opt = optax.adam(tc.lr)
     state = opt.init(theta)
@@ -96,12 +96,12 @@ def main(app) -> None:
         step_s.append(time.perf_counter() - t0)
         updates, state = opt.update(grad, state)
         theta = optax.apply_updates(theta, updates)
-        p = diff.apply_theta(p0, theta)
+        p = diff.apply_theta(p0, theta, g.static.dt)
         history.append({"step": k, "loss": value, "gamma": float(p.gamma),
                         "eps_scale": float(p.eps_scale), "gain": float(p.gain),
                         "v_maxs": [float(v) for v in p.supervisor.v_maxs], "seconds": step_s[-1]})
         say(f"step {k + 1}/{tc.steps}: loss {value:.4f} ({step_s[-1]:.1f} s)")
-    tuned = tuned_config(cfg, diff.apply_theta(p0, theta))
+    tuned = tuned_config(cfg, diff.apply_theta(p0, theta, g.static.dt))
     before = evaluate(cfg, tc.test_seed0, tc.test_seeds)
     after = evaluate(C.validate(tuned), tc.test_seed0, tc.test_seeds)
     keys = ["t_goal", "reached", "collisions", "c_eff", "cbf_active_pct", "min_true_h"]

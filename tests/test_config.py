@@ -24,6 +24,8 @@ from calm_jax import sweep
     ({"supervisor.T_hold": 0}, "supervisor.T_hold"),
     ({"sim.dt": 0.0}, "sim.dt"),
     ({"robot.gamma": -1.0}, "robot.gamma"),
+    ({"robot.gamma": 5.0, "sim.dt": 0.5}, "robot.gamma"),  # gamma dt = 2.5: voids the step
+    ({"robot.gamma": 50.0}, "robot.gamma"),  # gamma dt = 1 at the default dt = 0.02
     ({"seeds": 0}, "seeds"),
     ({"world.start": [4.0, 2.5]}, "world.start"),  # inside the first opening's upper circle
     ({"world.goal": [40.0, 0.0]}, "world.goal"),  # outside the workspace
@@ -66,3 +68,31 @@ def test_cli_exits_nonzero_with_a_one_line_error(tmp_path, arg, field):
     lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("calm-jax: config error:")]
     assert len(lines) == 1 and field in lines[0], proc.stderr
     assert not (tmp_path / "metrics.json").exists()
+
+
+def test_gamma_dt_error_names_both_fields():
+    with pytest.raises(C.ConfigError) as e:
+        C.validate(C.replace(C.Config(), **{"robot.gamma": 20.0, "sim.dt": 0.1}))
+    (msg,) = [p for p in e.value.problems if p.startswith("robot.gamma")]
+    assert "sim.dt" in msg and "< 1" in msg
+    C.validate(C.replace(C.Config(), **{"robot.gamma": 49.0}))  # gamma dt = 0.98 is valid
+
+
+@pytest.mark.parametrize("argv", [["--out", "/proc/nope"], ["--out", "/dev/null/x"]])
+def test_unwritable_output_folder_is_one_line_and_exit_2(argv, capsys):
+    from calm_jax import reproduce
+
+    with pytest.raises(SystemExit) as e:
+        reproduce.main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("calm-jax-reproduce: cannot write")
+    assert argv[1] in err[0]
+
+
+def test_bench_json_path_is_checked_before_any_work(capsys):
+    from calm_jax import bench
+
+    with pytest.raises(SystemExit) as e:
+        bench.main(["--json", "/proc/nope/bench.json", "--batches", "1"])
+    assert e.value.code == 2 and "calm-jax-bench: cannot write" in capsys.readouterr().err

@@ -19,14 +19,14 @@ def problem(request):
         "robot.eps_scale": 1.2}))
     g = sweep.build_group([(i, C.replace(cfg, seed=i)) for i in range(3)])
     params = sweep.stack_params(g.params)
-    theta = diff.init_theta(jax.tree.map(lambda a: a[0], params))
+    theta = diff.init_theta(jax.tree.map(lambda a: a[0], params), g.static.dt)
     return g, params, theta
 
 
 def test_init_theta_round_trips(problem):
     g, params, theta = problem
     p0 = jax.tree.map(lambda a: a[0], params)
-    back = diff.apply_theta(p0, theta)
+    back = diff.apply_theta(p0, theta, g.static.dt)
     for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(p0), strict=True):
         assert np.allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-9)
 
@@ -61,12 +61,13 @@ def test_gradients_are_finite_for_random_parameters(problem, values):
 
 
 def test_parametrisation_keeps_the_guarantee(problem):
-    """eps_scale >= 1 (P1 kept), v_max levels positive and non-decreasing, for any theta."""
+    """eps_scale >= 1 (P1 kept), 0 < gamma dt < 1 (the discrete-time condition), v_max levels
+    positive and non-decreasing, for any theta."""
     g, params, theta = problem
     flat, unravel = ravel_pytree(theta)
     for v in (-50.0, 0.0, 50.0):
         p = diff.apply_theta(jax.tree.map(lambda a: a[0], params),
-                             unravel(np.full(flat.shape, v)))
-        assert float(p.eps_scale) >= 1.0 and float(p.gamma) >= 0.0
+                             unravel(np.full(flat.shape, v)), g.static.dt)
+        assert float(p.eps_scale) >= 1.0 and 0.0 <= float(p.gamma) * g.static.dt < 1.0
         vm = np.asarray(p.supervisor.v_maxs)
         assert np.all(vm >= 0) and np.all(np.diff(vm) >= 0)

@@ -12,6 +12,7 @@ import pytest
 from calm_jax import config as C
 from calm_jax import study, sweep
 from calm_jax.rollout import TRACES
+from calm_jax.stats import wilson_interval
 from calm_jax.world import narrowest_opening, random_cluttered_world
 
 SC = C.StudyConf(n=12, robots=["r0", "r1", "r2"], seeds_per_world=2, world_seed=5, seed=3,
@@ -105,14 +106,15 @@ def test_a_world_that_cannot_be_built_is_reported_not_fatal(monkeypatch):
     bad = [r for r in res["rows"] if r["world_seed"] == 6]
     assert len(bad) == 6 and all(r["status"] == ["world_failed"] for r in bad)
     assert res["summary"]["failed_worlds"] == [6]
+    assert res["summary"]["failed_reasons"] == {"6": "no valid world"}
     assert all(r["reached_goal"] is not None for r in res["rows"] if r["world_seed"] == 5)
 
 
 def test_wilson_interval_known_values():
-    lo, hi = study.wilson_interval(5, 10)
+    lo, hi = wilson_interval(5, 10)
     assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
-    assert study.wilson_interval(0, 4)[0] == 0.0
-    assert study.wilson_interval(0, 0) is None
+    assert wilson_interval(0, 4)[0] == 0.0
+    assert wilson_interval(0, 0) is None
 
 
 def test_bad_study_config_is_an_error_before_compiling():
@@ -120,4 +122,9 @@ def test_bad_study_config_is_an_error_before_compiling():
         study.run_study(BASE, C.StudyConf(robots=["r9"]))
     with pytest.raises(C.ConfigError, match="study.n"):
         study.run_study(BASE, C.StudyConf(n=0))
+    # settings for which no random world exists, whatever the seed
+    with pytest.raises(C.ConfigError, match=r"study.min_opening = 1.5: .*1.514"):
+        study.run_study(BASE, C.StudyConf(min_opening=1.5))
+    with pytest.raises(C.ConfigError, match="study.n_obstacles = 6"):
+        study.run_study(BASE, C.StudyConf(n_obstacles=6))
     assert math.isfinite(study.peak_rss_mib())

@@ -383,7 +383,7 @@ class BatchedLauncher(Launcher):
 
         ident_keys = list(sweep.identifying_fields(C.Config()))
         columns = ["job", "overrides", "status", *ident_keys, "seeds",
-                   *sweep.METRIC_KEYS, "error"]
+                   *sweep.METRIC_KEYS, "certificate", "error"]
         for job, ret in zip(jobs, runs, strict=True):
             if job.task_config is None:
                 continue
@@ -402,10 +402,14 @@ class BatchedLauncher(Launcher):
                 metrics = job.result.metrics
             if metrics is not None:
                 row.update({k: metrics[k] for k in ident_keys if k in metrics})
-                if "summary" in metrics:  # seeds > 1: the means over seeds
+                if "summary" in metrics:  # seeds > 1: the means over seeds (certified: the
+                    # certified fraction), and every precondition that failed in some seed
                     row.update({k: metrics["summary"][k]["mean"] for k in sweep.METRIC_KEYS})
+                    failed = {n for r in metrics["seeds"] for n in r.get("certificate", [])}
+                    row["certificate"] = "|".join(sorted(failed))
                 else:
                     row.update({k: metrics.get(k) for k in sweep.METRIC_KEYS})
+                    row["certificate"] = "|".join(metrics.get("certificate", []))
             if ret.status == JobStatus.FAILED:
                 row["error"] = str(ret._return_value)
             self._rows[job.idx] = row

@@ -1,0 +1,67 @@
+"""The per-run certificate: bit bookkeeping, and which runs each precondition voids."""
+
+
+import numpy as np
+import pytest
+
+from calm_jax import certificate as cert
+from calm_jax import config as C
+from calm_jax import sweep
+
+
+def test_bits_round_trip_and_every_precondition_is_named():
+    names = list(cert.PRECONDITIONS)
+    assert len(set(cert.BIT.values())) == len(names)
+    held = {n: True for n in names}
+    assert int(cert.failed_bits(**held)) == 0 and cert.failed_names(0) == []
+    for n in names:
+        bits = int(cert.failed_bits(**(held | {n: False})))
+        assert cert.failed_names(bits) == [n]
+    with pytest.raises(ValueError, match="failed_bits needs"):
+        cert.failed_bits(p1=True)
+
+
+# one batch, one compilation: a short run next to the first Gap opening under each setting
+CASES = {
+    "baseline": ({"perception.noise_trunc": 3.0}, []),
+    "untruncated": ({}, ["noise_truncated"]),
+    "loose_truncation": ({"perception.noise_trunc": 4.0}, ["noise_truncated"]),
+    "eps_scale": ({"perception.noise_trunc": 3.0, "robot.eps_scale": 0.5}, ["eps_scale"]),
+    "uncertified_tables": ({"perception.noise_trunc": 3.0, "world.certified": False},
+                           ["lipschitz_certified"]),
+    "r2_percentile": ({"perception.noise_trunc": 3.0, "robot.name": "r2",
+                       "supervisor.betas": [40.0, 40.0, 40.0, 40.0]}, ["beta_100"]),
+}
+
+
+@pytest.fixture(scope="module")
+def runs():
+    base = {"sim.horizon": 2.0, "world.start": [2.6, 0.3], "world.n_pairs": 16,
+            "robot.name": "r1"}
+    cfgs = [C.replace(C.Config(), **(base | ch)) for ch, _ in CASES.values()]
+    return dict(zip(CASES, (r.metrics for r in sweep.run_configs(cfgs)), strict=True))
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_each_precondition_voids_exactly_its_runs(runs, case):
+    m = runs[case]
+    expected = CASES[case][1]
+    # p1 may fail too where the setting breaks it (measured against the true state)
+    extra = set(m["certificate"]) - set(expected) - {"p1"}
+    assert not extra and set(expected) <= set(m["certificate"]), m["certificate"]
+    assert m["certified"] == (not m["certificate"])
+    if case in ("baseline", "uncertified_tables", "r2_percentile"):
+        assert "p1" not in m["certificate"]  # truncation at the confidence keeps P1
+    if case == "r2_percentile":
+        assert "below_beta_100" in m["status"]
+
+
+def test_seed_summary_gives_the_certified_rate_a_wilson_interval():
+    rows = [{k: 0.0 for k in sweep.METRIC_KEYS + ("final_progress", "mean_margin")}
+            | {"certified": c, "reached_goal": True, "collided": False} for c in (1, 1, 1, 0)]
+    s = sweep.seed_summary(rows)
+    assert s["certified"]["mean"] == 0.75 and s["certified"]["n"] == 4
+    lo, hi = s["certified"]["ci95"]
+    assert 0.0 < lo < 0.75 < hi < 1.0
+    assert s["reached_goal"]["ci95"][1] == 1.0 and s["reached_goal"]["ci95"][0] < 1.0
+    assert np.isfinite(s["c_eff"]["ci95"]).all()
