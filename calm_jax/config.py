@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from calm_jax.supervisor import T_MAX
+from calm_jax.supervisor import READINGS, SOURCES, T_MAX
 
 
 class ConfigError(ValueError):
@@ -72,6 +72,9 @@ class SupervisorConf:
     eta_up: float = 0.05  # ... up if progress over T > eta_up [m]
     h_rel: float = 0.02  # relax if robust clearance < h_rel [m] ...
     h_up: float = 0.06  # ... up if robust clearance > h_up [m]
+    progress: str = "distance"  # Pi_T reading: distance [m] over T, or rate [m/s] (eta's unit)
+    progress_source: str = "estimate"  # estimate (raw x_hat), filtered (EMA of x_hat), odometry
+    progress_smoothing: float = 0.2  # the filtered source's weight per step, in (0, 1]
 
 
 @dataclass
@@ -259,12 +262,18 @@ def validate(cfg: Config) -> Config:
         _check(p, all(a <= b for a, b in itertools.pairwise(vs)), "supervisor.v_maxs", vs,
                "must be non-decreasing")
     _check(p, integer(s.T, 1, T_MAX), "supervisor.T", s.T, f"must be in [1, {T_MAX}] steps")
+    _check(p, lambda: s.progress in READINGS, "supervisor.progress", s.progress,
+           f"one of {list(READINGS)}")
+    _check(p, lambda: s.progress_source in SOURCES, "supervisor.progress_source",
+           s.progress_source, f"one of {list(SOURCES)}")
+    _check(p, num(s.progress_smoothing, 0, 1), "supervisor.progress_smoothing",
+           s.progress_smoothing, "must be finite and in (0, 1]")
     _check(p, integer(s.T_hold, 1, 10**6), "supervisor.T_hold", s.T_hold,
            "must be in [1, 10^6] steps")
     for name in ("eta_rel", "eta_up", "h_rel", "h_up"):
         v = getattr(s, name)
         _check(p, num(v, -1e3, 1e3, lo_open=False), f"supervisor.{name}", v,
-               "must be finite and in [-1e3, 1e3] m")
+               "must be finite and in [-1e3, 1e3] (m, or m/s for eta with progress = rate)")
     if real(s.eta_rel) and real(s.eta_up):
         _check(p, s.eta_rel < s.eta_up, "supervisor.eta_rel", s.eta_rel,
                f"must be < supervisor.eta_up = {s.eta_up!r}")

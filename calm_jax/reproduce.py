@@ -160,6 +160,72 @@ def table_e3(out, e3):
                        "Table VIII - E3: effect of sigma_max (R2, Gap, seed 0)")
 
 
+def _sign(x) -> int:
+    return int(x > 0) - int(x < 0)
+
+
+def e2_agreement(e2: dict) -> dict:
+    """Direction agreement of our E2 with the paper's Tables II-VII: for each parameter and
+    metric (t_goal, n_switches), the sign of the change from the first to the last swept value
+    (our last VALID value: eta_rel = 0.05 is rejected, eta_rel < eta_up), ours vs the paper's;
+    -> {"agree": n of 12, "cases": [(param, metric, ours, paper, agree)]}. An unreached goal
+    makes t_goal's direction undefined (no agreement)."""
+    cases = []
+    for param, _ in E2_PARAMS:
+        vals, pt, ps, _ = PAPER_E2[param]
+        ours = [e2.get((param, v)) for v in vals]
+        ours = [m for m in ours if m is not None and not m.get("error")]
+        for metric, paper in (("t_goal", pt), ("n_switches", ps)):
+            a, b = (ours[0][metric], ours[-1][metric]) if ours else (None, None)
+            mine = None if a is None or b is None else _sign(b - a)
+            theirs = _sign(paper[-1] - paper[0])
+            cases.append((param, metric, mine, theirs, mine == theirs))
+    return {"agree": sum(c[-1] for c in cases), "cases": cases}
+
+
+def readings_jobs() -> list[tuple[tuple[str, str], str, list[str], C.Config]]:
+    """E2 and E1's R2 jobs under every progress reading of the supervisor (source x reading):
+    -> [((source, reading), experiment, overrides, config)]."""
+    from calm_jax.supervisor import READINGS, SOURCES
+
+    base = [(e, ov, C.to_config(cfg)) for e in ("e1", "e2") for ov, cfg in experiment_jobs(e)]
+    base = [(e, ov, cfg) for e, ov, cfg in base if e == "e2" or cfg.robot.name == "r2"]
+    return [((src, rd), e, ov, C.replace(cfg, **{
+                "supervisor.progress_source": src, "supervisor.progress": rd}))
+            for rd in READINGS for src in SOURCES for e, ov, cfg in base]  # (records kept:
+    # the same static signature as E1-E3, so the whole reproduction stays one compilation)
+
+
+def table_readings(out, results) -> str:
+    """One row per progress reading: E2's direction agreement with Tables II-VII, switches at
+    the paper's defaults, and E1's R2 results."""
+    rows = []
+    for reading, jobs in results.items():
+        e2 = {(ov[0].split("=")[0].removeprefix("supervisor."), getattr(cfg.supervisor,
+               ov[0].split("=")[0].removeprefix("supervisor."))): m
+              for e, ov, cfg, m in jobs if e == "e2"}
+        e1 = [(cfg.world.name, m) for e, ov, cfg, m in jobs if e == "e1"]
+        agree = e2_agreement(e2)
+        sw = e2.get(("T", 5), {}).get("n_switches")
+        off = [f"{p} {'switches' if m == 'n_switches' else m}" for p, m, _, _, ok
+               in agree["cases"] if not ok]
+        row = [f"{reading[0]} / {reading[1]}", f"{agree['agree']} of 12", ", ".join(off) or
+               "none", sw]
+        for w in ("gap", "cluttered"):
+            ms = [m for ww, m in e1 if ww == w]
+            row += [_mean([m["c_eff"] for m in ms]), sum(bool(m["reached_goal"]) for m in ms)]
+        row.append(sum(bool(m["collided"]) for _, m in e1))
+        rows.append(row)
+    header = ["progress source / reading", "E2 directions as the paper", "disagreeing",
+              "switches at defaults "
+              "(paper 23)", "gap R2 c_eff [m]", "gap R2 goal (of 3)", "cluttered R2 c_eff [m]",
+              "cluttered R2 goal (of 3)", "R2 collisions"]
+    return write_table(out, "e2_readings", header, rows,
+                       "E2 readings - the supervisor's progress metric Pi_T: E2's direction "
+                       "agreement with Tables II-VII (t_goal and N_switches, first to last "
+                       "value) and E1's R2 results, per reading")
+
+
 def _trace(rec, key):
     alive = np.asarray(rec["alive"])
     y = np.asarray(rec[key])[alive]
@@ -203,9 +269,17 @@ def main(argv=None) -> None:
         ej = experiment_jobs(e)
         say(f"{e}: {len(ej)} jobs composed from conf/experiment/{e}.yaml")
         jobs += [(e, ov, cfg) for ov, cfg in ej]
+    rjobs = readings_jobs()
+    say(f"E2 readings: {len(rjobs)} jobs (E2 and E1's R2 under each progress reading)")
     compiles = sweep.compile_count()
-    results = sweep.run_configs([cfg for _, _, cfg in jobs], progress=say)
+    results = sweep.run_configs([cfg for _, _, cfg in jobs] + [j[3] for j in rjobs],
+                                progress=say)
     compiles = sweep.compile_count() - compiles
+    readings: dict = {}
+    for (reading, e, ov, cfg), res in zip(rjobs, results[len(jobs):], strict=True):
+        m = res.metrics if res.error is None else {"error": "; ".join(res.error.problems)}
+        readings.setdefault(reading, []).append((e, ov, cfg, m))
+    results = results[:len(jobs)]
     e1, e2, e3, recs, e3_recs, all_metrics = {}, {}, {}, {}, {}, []
     for (e, ov, raw), res in zip(jobs, results, strict=True):
         cfg = C.to_config(raw)
@@ -230,10 +304,12 @@ def main(argv=None) -> None:
     pe = base.perception
     perc = Perception(*(np.float64(v) for v in (pe.sigma_min, pe.sigma_max, pe.s_max,
                                                  pe.confidence, pe.noise_trunc)))
-    tables = [table_e1(out, e1), *tables_e2(out, e2), table_e3(out, e3)]
+    tables = [table_e1(out, e1), *tables_e2(out, e2), table_e3(out, e3),
+              table_readings(out, readings)]
     figs = figures(out, recs, e3_recs, worlds, perc)
     total = time.perf_counter() - t0
     counts = ", ".join(f"{e}: {sum(j[0] == e for j in jobs)}" for e in EXPERIMENTS)
+    counts += f", E2 readings: {len(rjobs)}"
     report = ["# calm-jax reproduction of CALM-CBF (E1-E3)", "",
               f"{len(jobs)} jobs ({counts}) in one batched call: {compiles} compilation(s), "
               f"{run_s:.1f} s for the runs, "

@@ -200,8 +200,10 @@ def step(carry: Carry, key, world: World, tables: LipschitzTables, p: RunParams,
     x_new = jnp.where(alive & finite, x_new, carry.x)
 
     s_hat = route_progress(out["x_hat"], world.route)
-    d_prog = route_progress(out["x_hat"] + st.dt * u, world.route) - s_hat
-    new_sup, switched = sup.step(carry.sup, p.supervisor, d_prog, out["h_hat"])
+    d_prog = route_progress(out["x_hat"] + st.dt * u, world.route) - s_hat  # odometry
+    new_sup, switched = sup.step(carry.sup, p.supervisor,
+                                 sup.next_progress(carry.sup, p.supervisor, d_prog, s_hat),
+                                 out["h_hat"], st.dt)
     supervised = alive & (p.variant == R2)  # R0 and R1 keep the top level
     new_sup = jax.tree.map(lambda n, o: jnp.where(supervised, n, o), new_sup, carry.sup)
     switched = switched & supervised

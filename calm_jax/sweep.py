@@ -41,7 +41,7 @@ from calm_jax.rollout import (
     batch_rollout,
 )
 from calm_jax.stats import wilson_interval
-from calm_jax.supervisor import SupervisorParams
+from calm_jax.supervisor import READINGS, SOURCES, SupervisorParams
 from calm_jax.world import World, build_world, pad_world, stack_worlds
 
 METRIC_KEYS = ("reached_goal", "collided", "min_true_h", "c_eff", "cbf_active_frac",
@@ -125,7 +125,9 @@ def run_params(cfg: C.Config, seed: int, world_index: int) -> RunParams:
                               f32(pe.confidence), f32(pe.noise_trunc)),
         supervisor=SupervisorParams(
             betas=f32(s.betas), v_maxs=f32(s.v_maxs), window=i32(s.T), hold=i32(s.T_hold),
-            eta_rel=f32(s.eta_rel), eta_up=f32(s.eta_up), h_rel=f32(s.h_rel), h_up=f32(s.h_up)),
+            eta_rel=f32(s.eta_rel), eta_up=f32(s.eta_up), h_rel=f32(s.h_rel), h_up=f32(s.h_up),
+            source=i32(SOURCES.index(s.progress_source)), reading=i32(READINGS.index(s.progress)),
+            smoothing=f32(s.progress_smoothing)),
         tables_certified=np.asarray(bool(cfg.world.certified)))
 
 

@@ -113,8 +113,9 @@ def test_early_exit_and_tiling_match_the_full_horizon_scan():
     assert np.asarray(fast["deadlocked"]).any() and np.asarray(fast["reached_goal"]).any()
     for k in sweep.METRIC_KEYS + ("status", "soft_time", "soft_violation"):
         a, b, t = np.asarray(fast[k]), np.asarray(full[k]), np.asarray(tiled[k])
-        if k.startswith("soft_"):
-            assert np.allclose(a, b, rtol=1e-9), k
+        if k.startswith("soft_"):  # float sums whose order XLA may fuse differently per
+            # program and batch shape: equal to rounding; every metric is bit-identical
+            assert np.allclose(a, b, rtol=1e-9) and np.allclose(a, t, rtol=1e-9), k
         else:
             assert np.array_equal(a, b, equal_nan=True), k
-        assert np.array_equal(a, t, equal_nan=True), k
+            assert np.array_equal(a, t, equal_nan=True), k

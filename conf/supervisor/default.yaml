@@ -8,3 +8,6 @@ eta_rel: 0.02
 eta_up: 0.05
 h_rel: 0.02
 h_up: 0.06
+progress: distance          # Pi_T reading: distance [m] over T steps, or rate [m/s] (eta's unit)
+progress_source: estimate   # estimate (raw x_hat; README "Model"), filtered (EMA of x_hat), odometry
+progress_smoothing: 0.2     # the filtered source's weight per step, in (0, 1]
