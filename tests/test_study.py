@@ -2,6 +2,7 @@
 chunks, and its per-run metrics equal those of the same runs through sweep.run_configs."""
 
 import csv
+import dataclasses
 import json
 import math
 
@@ -108,6 +109,21 @@ def test_a_world_that_cannot_be_built_is_reported_not_fatal(monkeypatch):
     assert res["summary"]["failed_worlds"] == [6]
     assert res["summary"]["failed_reasons"] == {"6": "no valid world"}
     assert all(r["reached_goal"] is not None for r in res["rows"] if r["world_seed"] == 5)
+
+
+def test_a_study_where_no_world_can_be_built_exits_1_with_the_reasons(monkeypatch, tmp_path,
+                                                                      capsys):
+    def never(seed, **kw):
+        raise ValueError(f"no layout for seed {seed}")
+
+    monkeypatch.setattr(study, "random_cluttered_world", never)
+    cfg = C.replace(BASE, study=dataclasses.replace(SC, out=str(tmp_path), figure=False))
+    with pytest.raises(SystemExit) as e:
+        study._main_app(cfg)
+    assert e.value.code == 1
+    err = capsys.readouterr().err
+    assert "worlds could not be built" in err and "no layout for seed" in err
+    assert "no run could run" in err and (tmp_path / study.CSV_FILE).exists()
 
 
 def test_wilson_interval_known_values():
