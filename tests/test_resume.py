@@ -125,9 +125,27 @@ def _assert_no_partial_results(d: Path) -> int:
     return n_marked
 
 
-def _interrupt(d: Path, log: Path, sig: int, trigger) -> str:
+def _interrupt(d: Path, log: Path, sig: int, trigger, attempts: int = 5) -> str:
     """Start the sweep into d, send sig once ``trigger()`` holds (polled while it runs);
-    -> its output. Fails if the sweep ended before the signal landed."""
+    -> its output. On a loaded machine the poll can miss the moment (the batched launcher
+    writes its jobs within milliseconds): then d is restored to its state before the attempt
+    and the sweep is interrupted again, up to ``attempts`` times."""
+    snap = d.with_name(d.name + ".before")
+    if d.exists():
+        shutil.copytree(d, snap)
+    for _ in range(attempts):
+        out, landed = _interrupt_once(d, log, sig, trigger)
+        if landed:
+            shutil.rmtree(snap, ignore_errors=True)
+            return out
+        shutil.rmtree(d)
+        if snap.exists():
+            shutil.copytree(snap, d)
+    raise AssertionError(f"the sweep ended before the signal landed, {attempts} times:\n{out}")
+
+
+def _interrupt_once(d: Path, log: Path, sig: int, trigger) -> tuple[str, bool]:
+    """One attempt of :func:`_interrupt`; -> (its output, whether the signal landed)."""
     with open(log, "w") as f:
         proc = subprocess.Popen([CLI, "-m", *ARGS, f"hydra.sweep.dir={d}"], cwd=d.parent,
                                 stdout=f, stderr=subprocess.STDOUT)
@@ -144,9 +162,7 @@ def _interrupt(d: Path, log: Path, sig: int, trigger) -> str:
         finally:
             if proc.poll() is None:
                 proc.kill()
-    out = log.read_text()
-    assert sent and rc != 0, f"the sweep ended before the signal landed:\n{out}"
-    return out
+    return log.read_text(), sent and rc != 0
 
 
 def test_interrupted_sweep_resumes_to_the_same_results(reference, tmp_path):
