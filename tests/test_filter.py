@@ -689,13 +689,14 @@ def test_rejects_bad_arguments():
 @given(st.integers(1, 40), st.data())
 def test_ranked_top_rows_match_lax_top_k(n, data):
     """The filter's rank-based top-k (working sets) picks what lax.top_k picks, ties (lowest
-    index first), infinities and NaN (never preferred) included. (Subnormals are left out: XLA
-    on CPU flushes them to zero in comparisons, so they tie with 0.)"""
+    index first), infinities and NaN (never preferred) included. (Left out, as they only
+    reorder ties: subnormals, which XLA on CPU flushes to zero in comparisons, and -0.0, which
+    lax.top_k's sort orders below +0.0 while a comparison finds them equal.)"""
     from calm_jax.filter import _top
 
     pool = st.sampled_from([0.0, 1.0, -1.0, 0.5, math.inf, -math.inf, math.nan]) | st.floats(
         -1e6, 1e6, allow_nan=False, allow_subnormal=False)
-    key = np.array(data.draw(st.lists(pool, min_size=n, max_size=n)))
+    key = np.array(data.draw(st.lists(pool, min_size=n, max_size=n))) + 0.0  # (-0.0 -> 0.0)
     k = data.draw(st.integers(1, n))
     expected = jax.lax.top_k(jnp.asarray(np.where(np.isnan(key), -np.inf, key)), k)[1]
     np.testing.assert_array_equal(_top(jnp.asarray(key), k), expected)
