@@ -125,23 +125,26 @@ def _assert_no_partial_results(d: Path) -> int:
     return n_marked
 
 
-def _interrupt(d: Path, log: Path, sig: int, trigger, attempts: int = 5) -> str:
+def _interrupt(d: Path, log: Path, sig: int, trigger, mid_sweep, attempts: int = 5) -> str:
     """Start the sweep into d, send sig once ``trigger()`` holds (polled while it runs);
-    -> its output. On a loaded machine the poll can miss the moment (the batched launcher
-    writes its jobs within milliseconds): then d is restored to its state before the attempt
-    and the sweep is interrupted again, up to ``attempts`` times."""
+    -> its output. The signal must land while jobs remain (``mid_sweep()`` after the attempt).
+    On a loaded machine the poll can miss that moment (the batched launcher writes its jobs
+    within milliseconds), so then d is restored to its state before the attempt and the sweep
+    is interrupted again, up to ``attempts`` times. Whatever the moment, no job folder may
+    hold partial results (checked after every attempt)."""
     snap = d.with_name(d.name + ".before")
     if d.exists():
         shutil.copytree(d, snap)
     for _ in range(attempts):
         out, landed = _interrupt_once(d, log, sig, trigger)
-        if landed:
+        _assert_no_partial_results(d)
+        if landed and mid_sweep():
             shutil.rmtree(snap, ignore_errors=True)
             return out
         shutil.rmtree(d)
         if snap.exists():
             shutil.copytree(snap, d)
-    raise AssertionError(f"the sweep ended before the signal landed, {attempts} times:\n{out}")
+    raise AssertionError(f"the signal never landed mid-sweep in {attempts} attempts:\n{out}")
 
 
 def _interrupt_once(d: Path, log: Path, sig: int, trigger) -> tuple[str, bool]:
@@ -170,13 +173,15 @@ def test_interrupted_sweep_resumes_to_the_same_results(reference, tmp_path):
     that rerun completes a job; rerun to completion: every job equals the reference."""
     d = tmp_path / "interrupted"
     _interrupt(d, tmp_path / "kill.log", signal.SIGKILL,
-               lambda: any(d.glob("*/metrics.json")))
+               lambda: any(d.glob("*/metrics.json")),
+               lambda: _assert_no_partial_results(d) < N_JOBS)
     n_marked = _assert_no_partial_results(d)
     assert n_marked < N_JOBS, "the signal landed after the last job"
 
     marked = set(d.glob(f"*/{MARKER}"))
     out = _interrupt(d, tmp_path / "int.log", signal.SIGINT,
-                     lambda: bool(set(d.glob(f"*/{MARKER}")) - marked))
+                     lambda: bool(set(d.glob(f"*/{MARKER}")) - marked),
+                     lambda: len(marked) < _assert_no_partial_results(d) < N_JOBS)
     if n_marked:
         assert f"{n_marked} of 6 jobs already complete, skipped" in out, out
     assert "Interrupted after" in out, out
