@@ -150,8 +150,11 @@ def _interrupt(d: Path, log: Path, sig: int, trigger, mid_sweep, attempts: int =
 def _interrupt_once(d: Path, log: Path, sig: int, trigger) -> tuple[str, bool]:
     """One attempt of :func:`_interrupt`; -> (its output, whether the signal landed)."""
     with open(log, "w") as f:
+        # (the child takes Ctrl-C as a terminal user's sweep would, even where this test runs
+        # as a background job, whose children inherit SIGINT ignored)
         proc = subprocess.Popen([CLI, "-m", *ARGS, f"hydra.sweep.dir={d}"], cwd=d.parent,
-                                stdout=f, stderr=subprocess.STDOUT)
+                                stdout=f, stderr=subprocess.STDOUT,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         try:
             deadline = time.monotonic() + TIMEOUT
             sent = False
