@@ -160,6 +160,13 @@ def table_e3(out, e3):
                        "Table VIII - E3: effect of sigma_max (R2, Gap, seed 0)")
 
 
+def _e2_cell(overrides: list[str], cfg: C.Config) -> tuple[str, float]:
+    """(parameter, value) of an E2 job: one-at-a-time, so its single override names the
+    supervisor parameter it varies."""
+    key = overrides[0].split("=")[0].removeprefix("supervisor.")
+    return key, getattr(cfg.supervisor, key)
+
+
 def _sign(x) -> int:
     return int(x > 0) - int(x < 0)
 
@@ -201,9 +208,7 @@ def table_readings(out, results) -> str:
     the paper's defaults, and E1's R2 results."""
     rows = []
     for reading, jobs in results.items():
-        e2 = {(ov[0].split("=")[0].removeprefix("supervisor."), getattr(cfg.supervisor,
-               ov[0].split("=")[0].removeprefix("supervisor."))): m
-              for e, ov, cfg, m in jobs if e == "e2"}
+        e2 = {_e2_cell(ov, cfg): m for e, ov, cfg, m in jobs if e == "e2"}
         e1 = [(cfg.world.name, m) for e, ov, cfg, m in jobs if e == "e1"]
         agree = e2_agreement(e2)
         sw = e2.get(("T", 5), {}).get("n_switches")
@@ -289,9 +294,8 @@ def main(argv=None) -> None:
             e1[(cfg.world.name, cfg.robot.name, cfg.seed)] = m
             if cfg.seed == 0:
                 recs[(cfg.world.name, cfg.robot.name)] = res.records
-        elif e == "e2":  # one-at-a-time: the job's single override names the parameter
-            key = ov[0].split("=")[0].removeprefix("supervisor.")
-            e2[(key, getattr(cfg.supervisor, key))] = m
+        elif e == "e2":
+            e2[_e2_cell(ov, cfg)] = m
         elif e == "e3" and res.error is None:
             e3[cfg.perception.sigma_max] = m
             e3_recs[cfg.perception.sigma_max] = res.records
