@@ -1,21 +1,31 @@
 """calm_jax: a JAX-vectorised batch simulator for CALM-CBF safety filters.
 
-Public API (see README):
+Public API (see README; imported lazily, so ``import calm_jax`` does not start JAX):
     safety_filter, FilterResult          closed-form MR-CBF safety filter (DESIGN §4)
     World, make_world, gap_world, cluttered_world
     Config, validate, ConfigError         configuration schema and eager validation
     run_configs                            many configs -> batched rollouts -> per-job results
     RunParams, Static, rollout, batch_rollout   the jitted rollout itself
+    Dynamics, SingleIntegrator            the robot's dynamics (the pluggable piece)
 """
 
-from calm_jax.config import Config, ConfigError, validate
-from calm_jax.filter import FilterResult, safety_filter
-from calm_jax.rollout import RunParams, Static, batch_rollout, rollout
-from calm_jax.sweep import run_configs
-from calm_jax.world import World, cluttered_world, gap_world, make_world
+import importlib
 
-__all__ = [
-    "Config", "ConfigError", "FilterResult", "RunParams", "Static", "World", "batch_rollout",
-    "cluttered_world", "gap_world", "make_world", "rollout", "run_configs", "safety_filter",
-    "validate",
-]
+_EXPORTS = {
+    "Config": "calm_jax.config", "ConfigError": "calm_jax.config",
+    "validate": "calm_jax.validate",
+    "FilterResult": "calm_jax.filter", "safety_filter": "calm_jax.filter",
+    "RunParams": "calm_jax.params", "Static": "calm_jax.params",
+    "batch_rollout": "calm_jax.rollout", "rollout": "calm_jax.rollout",
+    "run_configs": "calm_jax.sweep",
+    "World": "calm_jax.world", "cluttered_world": "calm_jax.world",
+    "gap_world": "calm_jax.world", "make_world": "calm_jax.world",
+    "Dynamics": "calm_jax.dynamics", "SingleIntegrator": "calm_jax.dynamics",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'calm_jax' has no attribute {name!r}")
+    return getattr(importlib.import_module(_EXPORTS[name]), name)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import platform
-import resource
 import statistics
 import sys
 import time
@@ -19,14 +18,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from calm_jax import config as C
-from calm_jax import sweep
+from calm_jax import runtime, sweep
 from calm_jax.filter import safety_filter
 from calm_jax.results import check_output_dir, write_json
-
-
-def peak_rss_mib() -> float:
-    """Peak resident memory of this process so far [MiB] (Linux ru_maxrss is in KiB)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+from calm_jax.rollout import batch_rollout
+from calm_jax.runtime import peak_rss_mib
+from calm_jax.sharding import stack_params
 
 
 def _timed(fn, *args, repeats: int):
@@ -40,12 +37,11 @@ def _timed(fn, *args, repeats: int):
 
 def bench_rollout(world: str, robot: str, batch: int, steps: int, repeats: int) -> dict:
     """Robot-steps per second of one robot variant in one world at one batch size."""
-    cfg = C.validate(C.replace(C.Config(), **{"world.name": world, "robot.name": robot,
-                                              "sim.horizon": steps * 0.02}))
-    members = [(i, C.replace(cfg, seed=i)) for i in range(batch)]
-    g = sweep.build_group(members)
-    params = sweep.stack_params(g.params)
-    fn = sweep.batch_rollout(g.static)
+    cfg = C.replace(C.Config(), **{"world.name": world, "robot.name": robot,
+                                   "sim.horizon": steps * 0.02})
+    g = sweep.seed_group(cfg, batch)
+    params = stack_params(g.params)
+    fn = batch_rollout(g.static)
     t0 = time.perf_counter()
     compiled = fn.lower(g.worlds, g.tables, params).compile()
     compile_s = time.perf_counter() - t0
@@ -178,7 +174,7 @@ def main(argv=None) -> None:
     a = ap.parse_args(argv)
     if a.json:
         check_output_dir(Path(a.json).parent, "calm-jax-bench")
-    sweep.enable_host_devices()  # (no compilation cache: compile times are measured)
+    runtime.enable_host_devices()  # (no compilation cache: compile times are measured)
     rows, frows, trows = [], [], []
     if a.tables:
         from calm_jax.world import gap_world

@@ -16,28 +16,25 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from calm_jax import config as C
-from calm_jax import results, sweep
+from calm_jax import handoff, results, runtime, study, sweep
 
 log = logging.getLogger("calm_jax")
-
-CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
-"""The repository's ``conf/`` folder (the package is installed editable, see README)."""
 
 
 def run_job(cfg: DictConfig) -> dict:
     """Task function: the job's result (precomputed by the batched launcher, or run now),
     written atomically to ``<output_dir>/metrics.json``. Raises ConfigError on bad input."""
     out = Path(HydraConfig.get().runtime.output_dir)
-    res = sweep.take_precomputed(cfg)
+    res = handoff.take(sweep.job_key(cfg))
     if res is None:
-        res = sweep.run_configs([cfg], progress=sweep.default_progress)[0]
+        res = sweep.run_configs([cfg], progress=runtime.default_progress)[0]
     if res.error is not None:
         raise res.error
     results.write_json(out / results.METRICS_FILE, res.metrics)
     if res.records is not None:
         recs = res.records if isinstance(res.records, dict) else {
             f"seed{i}_{k}": v for i, r in enumerate(res.records) for k, v in r.items()}
-        results.write_npz(out / "records.npz", recs)
+        results.write_npz(out / results.RECORDS_FILE, recs)
     m = res.metrics
     keys = ("reached_goal", "collided", "c_eff", "t_goal", "certified")
     if "summary" in m:  # seeds > 1: the means over seeds (rates for the booleans)
@@ -49,12 +46,10 @@ def run_job(cfg: DictConfig) -> dict:
     return m
 
 
-@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
+@hydra.main(version_base="1.3", config_path=C.CONF_DIR, config_name="config")
 def _app(cfg: DictConfig):
     if cfg.get("study") is not None:  # calm-jax +study=seeds study.n=10000 ...
-        from calm_jax.study import _main_app
-
-        return _main_app(cfg)
+        return study.study_app(cfg)
     try:
         return run_job(cfg)
     except C.ConfigError as e:
@@ -67,7 +62,7 @@ def _app(cfg: DictConfig):
 
 def main() -> None:
     C.register_configs()
-    sweep.setup_process()
+    runtime.setup_process()
     _app()
 
 

@@ -26,7 +26,8 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from calm_jax.rollout import RunParams, Static, rollout
+from calm_jax.params import RunParams, Static
+from calm_jax.rollout import rollout
 
 GAMMA_DT_MAX = 0.999
 """Upper bound of gamma dt in the parametrisation (the discrete-time condition gamma dt < 1

@@ -16,21 +16,22 @@ closed form for circular barriers: L(L_f h) = 0, L(h) = 1, L(L_g h) = 1 / max(R_
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from calm_jax._math import norm2, safe_norm
-from calm_jax.barrier import circle_barrier, lie_derivatives
+from calm_jax._math import norm2, safe_norm, smooth_norm2
+from calm_jax.barrier import lie_derivatives, obstacle_barrier
+from calm_jax.dynamics import SINGLE_INTEGRATOR, Dynamics
+from calm_jax.tree import pytree_dataclass
 from calm_jax.world import World
 
 N_QUANTITIES = 3  # L_f h, L_g h, h (alpha o h = gamma * h)
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class LipschitzTables:
     """Per-world Lipschitz data.
 
@@ -45,28 +46,23 @@ class LipschitzTables:
     cell: jax.Array
 
 
-jax.tree_util.register_dataclass(
-    LipschitzTables,
-    data_fields=[f.name for f in dataclasses.fields(LipschitzTables)],
-    meta_fields=[],
-)
-
-
 def _project_safe(z, center, radius_b):
     """Radial projection of z onto the closed safe set ||z - c|| >= R of one obstacle."""
-    dx, dy = z[0] - center[0], z[1] - center[1]  # components: no size-2 reductions on CPU
-    n = jnp.sqrt(dx * dx + dy * dy + 1e-30)
+    dx, dy = z[0] - center[0], z[1] - center[1]  # components (see calm_jax._math)
+    n = smooth_norm2(dx, dy)
     grow = jnp.maximum(n, radius_b) / n
     return jnp.stack([center[0] + dx * grow, center[1] + dy * grow])
 
 
-def pair_slopes(z1, z2, center, radius, radius_b):
-    """Finite-difference slopes (eq. 10) of m = (L_f h, L_g h, h) between two points of the
-    safe set (both projected onto it first); -> (3,)."""
+def pair_slopes(z1, z2, center, radius, radius_b, dyn: Dynamics = SINGLE_INTEGRATOR):
+    """Finite-difference slopes (eq. 10) of m = (L_f h, L_g h, h) between two positions of the
+    safe set (both projected onto it first), for the robot at rest there
+    (``dyn.initial_state``: the whole state of a single integrator); -> (3,)."""
     z1 = _project_safe(z1, center, radius_b)
     z2 = _project_safe(z2, center, radius_b)
+    h_fn = obstacle_barrier(dyn, center, radius)
     (h1, f1, g1), (h2, f2, g2) = (
-        lie_derivatives(lambda p: circle_barrier(p, center, radius), z) for z in (z1, z2))
+        lie_derivatives(h_fn, dyn.initial_state(z), dyn) for z in (z1, z2))
     dx, dy = z1[0] - z2[0], z1[1] - z2[1]
     dist = norm2(dx, dy)
     gx, gy = g1[0] - g2[0], g1[1] - g2[1]
@@ -101,7 +97,8 @@ def _sort_rows(s):
     return jnp.sum(jnp.where(at, s[..., :, None], 0.0), axis=-2)
 
 
-def global_constants(key, world: World, n_pairs: int = 20000, *, certified: bool = True):
+def global_constants(key, world: World, n_pairs: int = 20000, *, certified: bool = True,
+                     dyn: Dynamics = SINGLE_INTEGRATOR):
     """Global constants over the safe workspace (R0, R1); -> (K, 3).
 
     Pairs: z1 uniform in the workspace, z2 = z1 + a short random step (<= 0.25 m), both
@@ -113,7 +110,7 @@ def global_constants(key, world: World, n_pairs: int = 20000, *, certified: bool
     radius_b = world.barrier_radii
 
     def per_obstacle(c, r, rb):
-        s = jax.vmap(lambda a, b: pair_slopes(a, b, c, r, rb))(z1, z2)
+        s = jax.vmap(lambda a, b: pair_slopes(a, b, c, r, rb, dyn))(z1, z2)
         return jnp.max(s, axis=0)
 
     L = jax.vmap(per_obstacle)(world.centers, world.radii, radius_b)
@@ -129,7 +126,8 @@ def grid_shape(world: World, cell: float) -> tuple[int, int]:
 
 
 def build_tables(key, world: World, cell: float = 0.5, n_pairs: int = 64, *,
-                 n_global_pairs: int = 20000, certified: bool = True) -> LipschitzTables:
+                 n_global_pairs: int = 20000, certified: bool = True,
+                 dyn: Dynamics = SINGLE_INTEGRATOR) -> LipschitzTables:
     """Per-cell sorted slope sets (eq. 10-11) and global constants for one world.
 
     Each cell draws n_pairs pairs uniformly inside the cell (deterministic for a given key);
@@ -140,13 +138,14 @@ def build_tables(key, world: World, cell: float = 0.5, n_pairs: int = 64, *,
     nx, ny = grid_shape(world, cell)
     return build_tables_on_grid(key, world, jnp.asarray(cell, world.lo.dtype), nx=nx, ny=ny,
                                 n_pairs=n_pairs, n_global_pairs=n_global_pairs,
-                                certified=certified)
+                                certified=certified, dyn=dyn)
 
 
 @functools.partial(jax.jit, static_argnames=("nx", "ny", "n_pairs", "n_global_pairs",
-                                             "certified"))
+                                             "certified", "dyn"))
 def build_tables_on_grid(key, world: World, cell, *, nx: int, ny: int, n_pairs: int,
-                         n_global_pairs: int, certified: bool) -> LipschitzTables:
+                         n_global_pairs: int, certified: bool,
+                         dyn: Dynamics = SINGLE_INTEGRATOR) -> LipschitzTables:
     """:func:`build_tables` on a given (nx, ny) grid from world.lo; traceable, so it vmaps
     over stacked worlds that share the grid shape."""
     kg, kp = jax.random.split(key)
@@ -158,7 +157,7 @@ def build_tables_on_grid(key, world: World, cell, *, nx: int, ny: int, n_pairs: 
     radius_b = world.barrier_radii
 
     def cell_obstacle(p, corner, c, r, rb):
-        s = _sort_rows(jax.vmap(lambda q: pair_slopes(q[0], q[1], c, r, rb), out_axes=1)(p))
+        s = _sort_rows(jax.vmap(lambda q: pair_slopes(q[0], q[1], c, r, rb, dyn), out_axes=1)(p))
         if certified:
             nearest = jnp.clip(c, corner, corner + cell)
             sup = _analytic_sup(safe_norm(c - nearest), rb)
@@ -170,7 +169,7 @@ def build_tables_on_grid(key, world: World, cell, *, nx: int, ny: int, n_pairs: 
     slopes = per_grid(pts, corners, world.centers, world.radii, radius_b)
     slopes = jnp.where(world.obstacle_mask[None, None, :, None, None], slopes, 0.0)
     return LipschitzTables(
-        global_L=global_constants(kg, world, n_global_pairs, certified=certified),
+        global_L=global_constants(kg, world, n_global_pairs, certified=certified, dyn=dyn),
         slopes=slopes, origin=world.lo, cell=cell,
     )
 
@@ -178,11 +177,6 @@ def build_tables_on_grid(key, world: World, cell, *, nx: int, ny: int, n_pairs: 
 def window_size(cell: float, max_half_width: float) -> int:
     """Static window (cells per axis) that always covers a box of the given half-width."""
     return int(-(-2 * max_half_width // cell)) + 1
-
-
-def stack_tables(tables) -> LipschitzTables:
-    """Stack per-world tables (equal shapes) along a leading world axis."""
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *tables)
 
 
 def active_window(origin, cell, n_cells, x_hat, half_width, window: int):

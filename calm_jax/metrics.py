@@ -6,7 +6,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from calm_jax._math import safe_norm, safe_sqrt
-from calm_jax.world import D_ROBOT, World
+from calm_jax.constants import D_ROBOT
+from calm_jax.world import World
 
 
 def _chords(p, c1, r1, c2, r2):

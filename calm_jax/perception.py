@@ -7,19 +7,18 @@ the perception-driven error bound eps_hat = 3 sigma* (eq. 19) and noisy estimate
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from calm_jax._math import safe_norm, safe_sqrt
+from calm_jax.tree import pytree_dataclass
 
 S_THRES = 2.0
 """Aggregate beacon magnitude above which sigma is at its lower plateau (paper: 2)."""
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class Perception:
     """Noise-field parameters (array leaves, swept as data).
 
@@ -39,10 +38,6 @@ class Perception:
         """Global error bound eps_max = 3 sigma_max (P2)."""
         return self.confidence * self.sigma_max
 
-
-jax.tree_util.register_dataclass(
-    Perception, data_fields=[f.name for f in dataclasses.fields(Perception)], meta_fields=[]
-)
 
 N_RINGS = 3
 """Interior rings of eq. (18) (radii j / N_RINGS, j = 1..N_RINGS) plus the centre."""

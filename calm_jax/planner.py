@@ -1,70 +1,16 @@
-"""Route geometry and the nominal controller.
+"""Route planner for any world of circles (host-side numpy; a world's route is computed once).
 
-A route is a polyline (P, 2) from start to goal (padded by repeating the goal). Progress along
-it is the arclength of the closest point; the nominal controller steers at a carrot a fixed
-lookahead ahead on the route at the current speed cap.
+``segment_clearance`` (from ``calm_jax.polyline``) is re-exported here.
 """
 
 from __future__ import annotations
 
-import jax.numpy as jnp
+import dataclasses
 
-from calm_jax._math import value_at_min
+import numpy as np
 
-LOOKAHEAD = 1.0
-"""Carrot distance along the route [m]."""
-
-
-def _segments(route):
-    """Segment starts, directions, lengths and cumulative arclength of a (P, 2) polyline, as
-    x / y components (no size-2 reductions: they are slow library calls on CPU)."""
-    ax, ay = route[:-1, 0], route[:-1, 1]
-    dx, dy = route[1:, 0] - ax, route[1:, 1] - ay
-    length = jnp.sqrt(dx * dx + dy * dy)
-    cum = jnp.concatenate([jnp.zeros((1,), route.dtype), jnp.cumsum(length)])
-    return ax, ay, dx, dy, length, cum
-
-
-def route_length(route):
-    """Total arclength of the polyline; -> ()."""
-    return _segments(route)[-1][-1]
-
-
-def route_progress(p, route):
-    """Arclength s of the point of the route closest to p; p (2,) -> ()."""
-    ax, ay, dx, dy, length, cum = _segments(route)
-    rx, ry = p[0] - ax, p[1] - ay
-    t = jnp.clip((rx * dx + ry * dy) / jnp.maximum(length**2, 1e-12), 0.0, 1.0)
-    ex, ey = t * dx - rx, t * dy - ry
-    dist2 = jnp.where(length > 1e-9, ex * ex + ey * ey, jnp.inf)
-    return value_at_min(dist2, cum[:-1] + t * length)
-
-
-def route_point(s, route):
-    """Point at arclength s (clipped to the route); -> (2,)."""
-    ax, ay, dx, dy, length, cum = _segments(route)
-    s = jnp.clip(s, 0.0, cum[-1])
-    i = jnp.clip(jnp.searchsorted(cum, s, side="right", method="compare_all") - 1, 0,
-                 length.shape[0] - 1)
-    t = jnp.clip(jnp.where(length[i] > 1e-9, (s - cum[i]) / jnp.maximum(length[i], 1e-12), 0.0),
-                 0.0, 1.0)
-    return jnp.stack([ax[i] + t * dx[i], ay[i] + t * dy[i]])
-
-
-def nominal_control(x_hat, route, v_max, gain):
-    """u_nom = gain * (carrot - x_hat), its norm capped at v_max; -> (2,)."""
-    carrot = route_point(route_progress(x_hat, route) + LOOKAHEAD, route)
-    u = gain * (carrot - x_hat)
-    n = jnp.sqrt(u[0] * u[0] + u[1] * u[1] + 1e-30)
-    return u * jnp.minimum(1.0, v_max / n)
-
-
-# ---------------------------------------------------------------------------------------------
-# General planner for any world of circles (host-side numpy; a world's route is computed once).
-
-import dataclasses as _dataclasses  # noqa: E402
-
-import numpy as _np  # noqa: E402
+from calm_jax.constants import D_ROBOT
+from calm_jax.polyline import polyline_length, segment_clearance
 
 PLAN_CELL = 0.1
 """Grid resolution of the planner [m]."""
@@ -80,14 +26,14 @@ N_ROUTE = 48
 """Default padded length P of a planned route (waypoints; the goal is repeated)."""
 
 
-@_dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class Plan:
     """A planned route. route (P, 2) numpy (padded by repeating the goal; the straight
     start-goal segment when ``ok`` is False); ok: a valid route was found; n_waypoints: real
     waypoints before padding; length [m]; min_clearance: smallest distance of the route to a
     barrier circle (r_k + d_robot / 2) [m]; message: why planning failed ("" when ok)."""
 
-    route: _np.ndarray
+    route: np.ndarray
     ok: bool
     n_waypoints: int
     length: float
@@ -95,37 +41,145 @@ class Plan:
     message: str = ""
 
 
-def segment_clearance(a, b, centers, barrier_radii):
-    """Distance of the segments a-b to every barrier circle, minimised over circles:
-    min_k dist(segment, c_k) - R_k. a, b (..., 2); centers (K, 2); barrier_radii (K,) -> (...,)
-    (+inf when K = 0). Host-side numpy."""
-    a, b = _np.asarray(a, float), _np.asarray(b, float)
-    c, rb = _np.asarray(centers, float).reshape(-1, 2), _np.asarray(barrier_radii, float)
-    if len(c) == 0:
-        return _np.full(_np.broadcast_shapes(a.shape, b.shape)[:-1], _np.inf)
-    d = (b - a)[..., None, :]
-    w = c - a[..., None, :]
-    t = _np.clip(_np.sum(w * d, -1) / _np.maximum(_np.sum(d * d, -1), 1e-18), 0.0, 1.0)
-    dist = _np.linalg.norm(w - t[..., None] * d, axis=-1)
-    return _np.min(dist - rb, axis=-1)
-
-
 def _real_circles(centers, radii, mask):
-    from calm_jax.world import D_ROBOT
-
-    c = _np.asarray(centers, float).reshape(-1, 2)
-    r = _np.asarray(radii, float).reshape(-1)
-    m = _np.ones(len(c), bool) if mask is None else _np.asarray(mask, bool).reshape(-1)
+    """The unmasked circles' centers (K', 2) and barrier radii r_k + d_robot / 2 (K',)."""
+    c = np.asarray(centers, float).reshape(-1, 2)
+    r = np.asarray(radii, float).reshape(-1)
+    m = np.ones(len(c), bool) if mask is None else np.asarray(mask, bool).reshape(-1)
     return c[m], r[m] + D_ROBOT / 2
 
 
 def _pad_route(pts, n_route):
-    pts = _np.asarray(pts, float)
-    return _np.concatenate([pts, _np.repeat(pts[-1:], n_route - len(pts), axis=0)])
+    """pts (N, 2) padded to (n_route, 2) by repeating its last point."""
+    pts = np.asarray(pts, float)
+    return np.concatenate([pts, np.repeat(pts[-1:], n_route - len(pts), axis=0)])
 
 
-def _polyline_length(pts):
-    return float(_np.sum(_np.linalg.norm(_np.diff(pts, axis=0), axis=-1)))
+def _point_clearance(p, c, rb):
+    """Clearance min_k ||p - c_k|| - R_k of points p (..., 2) -> (...,) (+inf when K = 0)."""
+    if len(c) == 0:
+        return np.full(p.shape[:-1], np.inf)
+    return np.min(np.linalg.norm(p[..., None, :] - c, axis=-1) - rb, axis=-1)
+
+
+def _clearance_grid(c, rb, lo, hi, cell, margin, cap):
+    """Step 1: the grid of spacing ``cell`` over the box lo..hi shrunk by ``margin`` (by none
+    when the box is too small for it) and its clearance field, exact below ``cap`` (all the cost
+    and the checks need) and capped at it. -> (nx, ny, nodes (nx * ny, 2), clearance (nx * ny,))
+    with node index i * ny + j for grid point (xs[i], ys[j])."""
+    m = margin if np.all(hi - lo > 2 * margin + 2 * cell) else 0.0
+    xs = np.arange(lo[0] + m, hi[0] - m + 1e-9, cell)
+    ys = np.arange(lo[1] + m, hi[1] - m + 1e-9, cell)
+    nx, ny = len(xs), len(ys)
+    pts = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
+    clr = np.full((nx, ny), cap)
+    for ck, rk in zip(c, rb, strict=True):
+        reach = rk + cap
+        i0, i1 = np.searchsorted(xs, [ck[0] - reach, ck[0] + reach])
+        j0, j1 = np.searchsorted(ys, [ck[1] - reach, ck[1] + reach])
+        if i0 >= i1 or j0 >= j1:
+            continue
+        d = np.hypot(xs[i0:i1, None] - ck[0], ys[None, j0:j1] - ck[1]) - rk
+        np.minimum(clr[i0:i1, j0:j1], d, out=clr[i0:i1, j0:j1])
+    return nx, ny, pts, clr.ravel()
+
+
+def _grid_graph(nx, ny, free, w, cell):
+    """Step 2a: the 8-connected graph over the free grid nodes as a sparse (n, n) matrix; an
+    edge costs its length times the mean of its end nodes' weights ``w``."""
+    from scipy.sparse import coo_matrix
+
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    rows, cols, costs = [], [], []
+    for dx, dy in ((1, 0), (0, 1), (1, 1), (1, -1)):
+        a = idx[max(0, -dx):nx - max(0, dx), max(0, -dy):ny - max(0, dy)].ravel()
+        b = idx[max(0, dx):nx + min(0, dx), max(0, dy):ny + min(0, dy)].ravel()
+        keep = free[a] & free[b]
+        a, b = a[keep], b[keep]
+        rows.append(a)
+        cols.append(b)
+        costs.append(cell * np.hypot(dx, dy) * 0.5 * (w[a] + w[b]))
+    n = nx * ny
+    return coo_matrix((np.concatenate(costs), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(n, n)).tocsr()
+
+
+def _connect(p, h_p, pts, free_idx, c, rb, clearance):
+    """Step 2b: the nearest (of the 64 nearest) free node joined to p by a segment that keeps
+    min(clearance, h_p), p's own clearance; None if there is none."""
+    d = np.linalg.norm(pts[free_idx] - p, axis=-1)
+    near = free_idx[np.argsort(d)[:64]]
+    ok = segment_clearance(p[None], pts[near], c, rb) >= min(clearance, h_p) - 1e-9
+    return int(near[np.argmax(ok)]) if np.any(ok) else None
+
+
+def _shortest_path(graph, s, g):
+    """Step 2c: Dijkstra from node s; the node chain s .. g of the cheapest path, or None when g
+    is unreachable."""
+    from scipy.sparse.csgraph import dijkstra
+
+    dist, pred = dijkstra(graph, directed=False, indices=s, return_predecessors=True)
+    if not np.isfinite(dist[g]):
+        return None
+    chain = [g]
+    while chain[-1] != s:
+        chain.append(int(pred[chain[-1]]))
+    return chain[::-1]
+
+
+def _shortcut(path, pclr, c, rb, preferred_clearance, floor):
+    """Step 3: from each kept waypoint of ``path`` (N, 2) (clearances ``pclr`` (N,)) jump to
+    the farthest later one whose straight segment keeps min(preferred_clearance, the narrowest
+    clearance of the path it replaces) (and at least ``floor``). -> the kept waypoints."""
+    keep_i, i = [0], 0
+    while i < len(path) - 1:
+        js = np.arange(i + 1, len(path))
+        need = np.minimum(preferred_clearance, np.minimum.accumulate(pclr[i + 1:]))
+        need = np.minimum(need, pclr[i]) - 1e-3
+        ok = segment_clearance(path[i][None], path[js], c, rb) >= np.maximum(need, floor)
+        ok[0] = True
+        i = int(js[np.flatnonzero(ok)[-1]])
+        keep_i.append(i)
+    return path[keep_i]
+
+
+def _cut_corners_once(route, c, rb, preferred_clearance, floor, n_route):
+    """One round of step 4: replace each corner turning by more than 20 degrees by two points
+    on its legs (at most 0.5 m and a quarter of each leg from it), when the cut keeps the
+    clearance of the corner's legs (capped at preferred_clearance; at least ``floor``) and the
+    route stays within ``n_route`` waypoints."""
+    out = [route[0]]
+    for k in range(1, len(route) - 1):
+        a, v, b = out[-1], route[k], route[k + 1]
+        u1, u2 = v - a, b - v
+        n1, n2 = np.linalg.norm(u1), np.linalg.norm(u2)
+        if n1 < 1e-9 or n2 < 1e-9:
+            continue
+        cos_turn = float(u1 @ u2 / (n1 * n2))
+        t = min(0.5, 0.25 * n1, 0.25 * n2)
+        q1, q2 = v - t * u1 / n1, v + t * u2 / n2
+        need = min(preferred_clearance,
+                   float(segment_clearance(a, v, c, rb)),
+                   float(segment_clearance(v, b, c, rb))) - 1e-3
+        if (cos_turn < np.cos(np.radians(20.0)) and len(route) + len(out) < n_route
+                and float(segment_clearance(q1, q2, c, rb)) >= max(need, floor)):
+            out += [q1, q2]
+        else:
+            out.append(v)
+    out.append(route[-1])
+    return np.asarray(out)
+
+
+def _check_route(route, c, rb, floor, n_route):
+    """Step 5: the exact check of every segment against every circle. -> (min clearance of
+    the route, "" or why it fails)."""
+    if len(route) > n_route:
+        return float("nan"), f"the route needs {len(route)} waypoints > n_route = {n_route}"
+    seg = segment_clearance(route[:-1], route[1:], c, rb)
+    min_clr = float(np.min(seg)) if len(seg) else float("inf")
+    if not (min_clr >= floor - 1e-9 and min_clr > 0):
+        return min_clr, f"internal check failed: a segment keeps only {min_clr:.4f} m"
+    return min_clr, ""
 
 
 def plan_route(centers, radii, lo, hi, start, goal, *, mask=None, n_route: int = N_ROUTE,
@@ -138,6 +192,7 @@ def plan_route(centers, radii, lo, hi, start, goal, *, mask=None, n_route: int =
 
     Algorithm ("clearance-weighted grid Dijkstra with clearance-preserving shortcutting"):
 
+    0. A straight start-goal segment that keeps ``preferred_clearance`` is the route.
     1. Occupancy grid of spacing ``cell`` over the workspace shrunk by ``margin``; a node is free
        when its clearance ``min_k ||p - c_k|| - (r_k + d_robot/2)`` is >= ``clearance``.
     2. Dijkstra (scipy.sparse.csgraph) over the 8-connected free nodes; a step costs its length
@@ -157,149 +212,55 @@ def plan_route(centers, radii, lo, hi, start, goal, *, mask=None, n_route: int =
     more than ``n_route`` waypoints) returns ``ok=False`` with a message, never raises.
     -> :class:`Plan` with a (n_route, 2) route.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import dijkstra
-
     c, rb = _real_circles(centers, radii, mask)
-    lo, hi = _np.asarray(lo, float), _np.asarray(hi, float)
-    start, goal = _np.asarray(start, float), _np.asarray(goal, float)
-    straight = _pad_route(_np.stack([start, goal]), n_route)
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    start, goal = np.asarray(start, float), np.asarray(goal, float)
+    straight = _pad_route(np.stack([start, goal]), n_route)
 
     def fail(msg):
-        return Plan(straight, False, 2, _polyline_length(straight), float("nan"), msg)
+        return Plan(straight, False, 2, polyline_length(straight), float("nan"), msg)
 
-    def clr_pts(p):
-        if len(c) == 0:
-            return _np.full(p.shape[:-1], _np.inf)
-        return _np.min(_np.linalg.norm(p[..., None, :] - c, axis=-1) - rb, axis=-1)
-
-    h_start, h_goal = float(clr_pts(start)), float(clr_pts(goal))
+    h_start, h_goal = float(_point_clearance(start, c, rb)), float(_point_clearance(goal, c, rb))
     if h_start <= 0:
         return fail(f"start {start.tolist()} is inside a barrier (clearance {h_start:.3f})")
     if h_goal <= 0:
         return fail(f"goal {goal.tolist()} is inside a barrier (clearance {h_goal:.3f})")
     floor = min(clearance, h_start, h_goal)  # the clearance every segment must keep
-    if float(segment_clearance(start, goal, c, rb)) >= preferred_clearance:
-        return Plan(straight, True, 2, _polyline_length(straight),
-                    float(segment_clearance(start, goal, c, rb)))
+    h_straight = float(segment_clearance(start, goal, c, rb))
+    if h_straight >= preferred_clearance:  # 0.
+        return Plan(straight, True, 2, polyline_length(straight), h_straight)
 
-    # 1. grid and clearance field
-    m = margin if _np.all(hi - lo > 2 * margin + 2 * cell) else 0.0
-    xs = _np.arange(lo[0] + m, hi[0] - m + 1e-9, cell)
-    ys = _np.arange(lo[1] + m, hi[1] - m + 1e-9, cell)
-    nx, ny = len(xs), len(ys)
-    pts = _np.stack(_np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
-    # clearance field, exact below `cap` (all the cost and the checks need), capped above it
-    cap = max(preferred_clearance, clearance) + cell
-    clr = _np.full((nx, ny), cap)
-    for ck, rk in zip(c, rb, strict=True):
-        reach = rk + cap
-        i0, i1 = _np.searchsorted(xs, [ck[0] - reach, ck[0] + reach])
-        j0, j1 = _np.searchsorted(ys, [ck[1] - reach, ck[1] + reach])
-        if i0 >= i1 or j0 >= j1:
-            continue
-        d = _np.hypot(xs[i0:i1, None] - ck[0], ys[None, j0:j1] - ck[1]) - rk
-        _np.minimum(clr[i0:i1, j0:j1], d, out=clr[i0:i1, j0:j1])
-    clr = clr.ravel()
+    nx, ny, pts, clr = _clearance_grid(c, rb, lo, hi, cell, margin,  # 1.
+                                       cap=max(preferred_clearance, clearance) + cell)
     free = clr >= clearance
-    w = 1.0 + clearance_weight * _np.clip(1.0 - clr / preferred_clearance, 0.0, 1.0) ** 2
-
-    # 2. 8-connected graph over free nodes, Dijkstra
-    idx = _np.arange(nx * ny).reshape(nx, ny)
-    rows, cols, costs = [], [], []
-    for dx, dy in ((1, 0), (0, 1), (1, 1), (1, -1)):
-        a = idx[max(0, -dx):nx - max(0, dx), max(0, -dy):ny - max(0, dy)].ravel()
-        b = idx[max(0, dx):nx + min(0, dx) or None, max(0, dy):ny + min(0, dy) or None].ravel()
-        keep = free[a] & free[b]
-        a, b = a[keep], b[keep]
-        rows.append(a)
-        cols.append(b)
-        costs.append(cell * _np.hypot(dx, dy) * 0.5 * (w[a] + w[b]))
-    n = nx * ny
-    graph = coo_matrix((_np.concatenate(costs), (_np.concatenate(rows), _np.concatenate(cols))),
-                       shape=(n, n)).tocsr()
-
-    free_idx = _np.flatnonzero(free)
+    w = 1.0 + clearance_weight * np.clip(1.0 - clr / preferred_clearance, 0.0, 1.0) ** 2
+    graph = _grid_graph(nx, ny, free, w, cell)  # 2.
+    free_idx = np.flatnonzero(free)
     if len(free_idx) == 0:
         return fail("no free grid cell (the workspace is blocked)")
-
-    def connect(p, h_p):
-        """Nearest free node joined to p by a segment that keeps min(clearance, h_p)."""
-        d = _np.linalg.norm(pts[free_idx] - p, axis=-1)
-        near = free_idx[_np.argsort(d)[:64]]
-        ok = segment_clearance(p[None], pts[near], c, rb) >= min(clearance, h_p) - 1e-9
-        return int(near[_np.argmax(ok)]) if _np.any(ok) else None
-
-    s, g = connect(start, h_start), connect(goal, h_goal)
+    s = _connect(start, h_start, pts, free_idx, c, rb, clearance)
+    g = _connect(goal, h_goal, pts, free_idx, c, rb, clearance)
     if s is None or g is None:
-        which = "start" if s is None else "goal"
-        return fail(f"the {which} cannot be joined to the free space")
-    dist, pred = dijkstra(graph, directed=False, indices=s, return_predecessors=True)
-    if not _np.isfinite(dist[g]):
+        return fail(f"the {'start' if s is None else 'goal'} cannot be joined to the free space")
+    chain = _shortest_path(graph, s, g)
+    if chain is None:
         return fail("no collision-free route from start to goal")
-    chain = [g]
-    while chain[-1] != s:
-        chain.append(int(pred[chain[-1]]))
-    chain = chain[::-1]
-    path = _np.concatenate([start[None], pts[chain], goal[None]])
-    pclr = _np.concatenate([[h_start], clr[chain], [h_goal]])
+    path = np.concatenate([start[None], pts[chain], goal[None]])
+    pclr = np.concatenate([[h_start], clr[chain], [h_goal]])
 
-    # 3. clearance-preserving shortcutting
-    keep_i, i = [0], 0
-    while i < len(path) - 1:
-        js = _np.arange(i + 1, len(path))
-        need = _np.minimum(preferred_clearance, _np.minimum.accumulate(pclr[i + 1:]))
-        need = _np.minimum(need, pclr[i]) - 1e-3
-        ok = segment_clearance(path[i][None], path[js], c, rb) >= _np.maximum(need, floor)
-        ok[0] = True
-        i = int(js[_np.flatnonzero(ok)[-1]])
-        keep_i.append(i)
-    route = path[keep_i]
-
-    # 4. corner cutting
-    for _ in range(2):
-        out = [route[0]]
-        for k in range(1, len(route) - 1):
-            a, v, b = out[-1], route[k], route[k + 1]
-            u1, u2 = v - a, b - v
-            n1, n2 = _np.linalg.norm(u1), _np.linalg.norm(u2)
-            if n1 < 1e-9 or n2 < 1e-9:
-                continue
-            cos_turn = float(u1 @ u2 / (n1 * n2))
-            t = min(0.5, 0.25 * n1, 0.25 * n2)
-            q1, q2 = v - t * u1 / n1, v + t * u2 / n2
-            need = min(preferred_clearance,
-                       float(segment_clearance(a, v, c, rb)),
-                       float(segment_clearance(v, b, c, rb))) - 1e-3
-            if (cos_turn < _np.cos(_np.radians(20.0)) and len(route) + len(out) < n_route
-                    and float(segment_clearance(q1, q2, c, rb)) >= max(need, floor)):
-                out += [q1, q2]
-            else:
-                out.append(v)
-        out.append(route[-1])
-        route = _np.asarray(out)
-
-    # 5. exact check
-    if len(route) > n_route:
-        return fail(f"the route needs {len(route)} waypoints > n_route = {n_route}")
-    seg = segment_clearance(route[:-1], route[1:], c, rb)
-    min_clr = float(_np.min(seg)) if len(seg) else float("inf")
-    if not (min_clr >= floor - 1e-9 and min_clr > 0):
-        return fail(f"internal check failed: a segment keeps only {min_clr:.4f} m")
-    return Plan(_pad_route(route, n_route), True, len(route), _polyline_length(route), min_clr)
+    route = _shortcut(path, pclr, c, rb, preferred_clearance, floor)  # 3.
+    for _ in range(2):  # 4.
+        route = _cut_corners_once(route, c, rb, preferred_clearance, floor, n_route)
+    min_clr, problem = _check_route(route, c, rb, floor, n_route)  # 5.
+    if problem:
+        return fail(problem)
+    return Plan(_pad_route(route, n_route), True, len(route), polyline_length(route), min_clr)
 
 
 def plan_world(world, **kwargs) -> Plan:
     """:func:`plan_route` for a (single, unbatched) ``calm_jax.world.World``; its own route is
     ignored. Keyword arguments as for plan_route."""
-    import jax
-
-    w = jax.device_get(world)
-    return plan_route(w.centers, w.radii, w.lo, w.hi, w.start, w.goal,
-                      mask=w.obstacle_mask, **kwargs)
-
-
-def plan_worlds(worlds, **kwargs):
-    """Plan every world of a sequence; -> (routes (W, P, 2) numpy, ok (W,) bool, plans)."""
-    plans = [plan_world(w, **kwargs) for w in worlds]
-    return (_np.stack([p.route for p in plans]), _np.array([p.ok for p in plans]), plans)
+    w = {k: np.asarray(getattr(world, k)) for k in
+         ("centers", "radii", "lo", "hi", "start", "goal", "obstacle_mask")}
+    return plan_route(w["centers"], w["radii"], w["lo"], w["hi"], w["start"], w["goal"],
+                      mask=w["obstacle_mask"], **kwargs)

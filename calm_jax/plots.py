@@ -12,9 +12,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from calm_jax.constants import D_ROBOT  # noqa: E402
 from calm_jax.perception import Perception, noise_sigma  # noqa: E402
 from calm_jax.results import write_atomic  # noqa: E402
-from calm_jax.world import D_ROBOT, World  # noqa: E402
+from calm_jax.world import World  # noqa: E402
 
 ROBOT_COLORS = {"r0": "tab:blue", "r1": "tab:orange", "r2": "tab:green"}
 

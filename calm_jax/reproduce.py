@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from calm_jax import config as C
-from calm_jax import plots, sweep
+from calm_jax import plots, runtime, sweep
 from calm_jax.perception import Perception
 from calm_jax.results import check_output_dir, write_atomic, write_json
 from calm_jax.world import build_world
@@ -50,10 +50,9 @@ def experiment_jobs(name: str) -> list[tuple[list[str], object]]:
     from hydra.core.plugins import Plugins
     from hydra.plugins.sweeper import Sweeper
 
-    from calm_jax.cli import CONF_DIR
 
     C.register_configs()
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+    with initialize_config_dir(config_dir=C.CONF_DIR, version_base="1.3"):
         base = [f"+experiment={name}"]
         hc = compose(config_name="config", overrides=base, return_hydra_config=True)
         # the class as Hydra's plugin scan loaded it (a plain import would see other bases)
@@ -265,10 +264,10 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="calm-jax-reproduce", description=__doc__)
     ap.add_argument("--out", default="calm_jax_results", help="output folder")
     a = ap.parse_args(argv)
-    sweep.setup_process()
+    runtime.setup_process()
     out = check_output_dir(a.out, "calm-jax-reproduce")
     t0 = time.perf_counter()
-    say = sweep.default_progress
+    say = runtime.default_progress
     jobs = []
     for e in EXPERIMENTS:
         ej = experiment_jobs(e)

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 METRICS_FILE = "metrics.json"
+RECORDS_FILE = "records.npz"
 
 
 def check_output_dir(path: str | os.PathLike, prog: str) -> Path:

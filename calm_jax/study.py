@@ -12,7 +12,7 @@ chunk's worlds (host, planner included) and their Lipschitz tables (one jitted `
 :func:`calm_jax.lipschitz.build_tables` over the stacked worlds, ``study.table_batch`` worlds
 per vmap), run all the chunk's runs as ONE call of :func:`calm_jax.rollout.batch_rollout`
 (every chunk has the same shapes, so it compiles once), keep the per-run metrics
-(:func:`calm_jax.sweep.run_metrics`) and drop the tables. Memory is therefore bounded by one
+(:func:`calm_jax.job_metrics.run_metrics`) and drop the tables. Memory is therefore bounded by one
 chunk: ``chunk_worlds * nx * ny * K * 3 * n_pairs`` floats of tables (16 worlds x 11.5 MB at the
 default n_pairs = 16 of ``conf/study/seeds.yaml``) plus the rollout of ``chunk_worlds *
 seeds_per_world * len(robots)`` runs.
@@ -37,30 +37,35 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import hydra
 import jax
 import jax.numpy as jnp
 import numpy as np
+from hydra.core.hydra_config import HydraConfig
 
 from calm_jax import config as C
-from calm_jax import sweep
-from calm_jax.bench import peak_rss_mib
-from calm_jax.lipschitz import LipschitzTables, build_tables, window_size
+from calm_jax import job_metrics, runtime, tree
+from calm_jax.constants import ROBOT_NAMES
+from calm_jax.intervals import wilson_interval
+from calm_jax.lipschitz import LipschitzTables, build_tables
+from calm_jax.params import run_params, static_for, window_for
 from calm_jax.results import check_output_dir, write_atomic, write_json
-from calm_jax.rollout import batch_rollout
-from calm_jax.stats import wilson_interval
+from calm_jax.rollout import TRACES, batch_rollout
+from calm_jax.runtime import peak_rss_mib
+from calm_jax.sharding import stack_params
+from calm_jax.validate import validate
 from calm_jax.world import (
     World,
     narrowest_opening,
     random_cluttered_world,
     random_world_problems,
-    stack_worlds,
 )
 
 CSV_FILE, SUMMARY_FILE, FIGURE_FILE = "runs.csv", "summary.json", "study.png"
 ID_COLUMNS = ("world_seed", "robot", "noise_seed", "narrowest_opening")
 EXTRA_COLUMNS = ("status", "certificate", "final_progress", "mean_margin")
-COLUMNS = ID_COLUMNS + sweep.METRIC_KEYS + EXTRA_COLUMNS
-"""Columns of runs.csv (status: '|'-joined status names of sweep.STATUS_NAMES, or timeout;
+COLUMNS = ID_COLUMNS + job_metrics.METRIC_KEYS + EXTRA_COLUMNS
+"""Columns of runs.csv (status: '|'-joined status names of calm_jax.status.NAMES, or timeout;
 certificate: '|'-joined names of the failed preconditions, empty when certified)."""
 
 
@@ -118,16 +123,16 @@ def build_tables_batched(table_seeds, worlds: World, cell: float, n_pairs: int, 
     return fn(keys, worlds)
 
 
-def _check_study(cfg: C.Config, sc: C.StudyConf) -> None:
+def _check_study(sc: C.StudyConf) -> None:
     p = []
     for name, lo in (("n", 1), ("seeds_per_world", 1), ("chunk_worlds", 1), ("table_batch", 1),
                      ("n_global_pairs", 1), ("n_obstacles", 2)):
         v = getattr(sc, name)
         if not isinstance(v, int) or isinstance(v, bool) or v < lo:
             p.append(f"study.{name} = {v!r}: must be an integer >= {lo}")
-    bad = [r for r in sc.robots if r not in C.ROBOT_NAMES]
+    bad = [r for r in sc.robots if r not in ROBOT_NAMES]
     if not sc.robots or bad:
-        p.append(f"study.robots = {list(sc.robots)!r}: a non-empty list of {list(C.ROBOT_NAMES)}")
+        p.append(f"study.robots = {list(sc.robots)!r}: a non-empty list of {list(ROBOT_NAMES)}")
     if not (isinstance(sc.min_opening, (int, float)) and math.isfinite(sc.min_opening)):
         p.append(f"study.min_opening = {sc.min_opening!r}: must be a finite number")
     elif not p:  # settings for which no random world exists, whatever its seed
@@ -149,20 +154,19 @@ def run_study(cfg: C.Config, sc: C.StudyConf | None = None, *,
     ``cfg`` is the base config (perception, supervisor, sim, robot gains, world cell / n_pairs /
     certified); ``sc`` defaults to ``cfg.study``. Invalid input raises ConfigError before any
     compilation. Writes nothing (see :func:`write_study`)."""
-    say = progress or sweep.default_progress
+    say = progress or runtime.default_progress
     sc = cfg.study if sc is None else sc
     if sc is None:
         raise C.ConfigError(["study = None: no study configured (use +study=seeds)"])
-    _check_study(cfg, sc)
+    _check_study(sc)
     t_start = time.perf_counter()
     base = C.replace(cfg, **{"world.name": "random", "world.table_seed": sc.world_seed,
                              "study": None})
-    robot_cfgs = {r: C.validate(C.replace(base, **{"robot.name": r})) for r in sc.robots}
+    robot_cfgs = {r: validate(C.replace(base, **{"robot.name": r})) for r in sc.robots}
     runs = study_runs(sc)
     n_worlds = runs[-1].world + 1
     wc = base.world
-    window = window_size(wc.cell, max(sweep.half_width(c) for c in robot_cfgs.values()))
-    static = sweep.static_for(base, window)
+    static = static_for(base, window_for(list(robot_cfgs.values()), wc.cell))
     fn = batch_rollout(static)
     per_world = sc.seeds_per_world * len(sc.robots)
     chunk_worlds = min(sc.chunk_worlds, n_worlds)
@@ -197,29 +201,29 @@ def run_study(cfg: C.Config, sc: C.StudyConf | None = None, *,
             seeds = [sc.world_seed + i for i in order]
             stack += [stack[-1]] * (chunk_worlds - len(stack))  # same shapes: no recompile
             seeds += [seeds[-1]] * (chunk_worlds - len(seeds))
-            stacked = stack_worlds(stack)
+            stacked = tree.stack(stack)
             tables = jax.block_until_ready(build_tables_batched(
                 seeds, stacked, wc.cell, wc.n_pairs, certified=wc.certified,
                 n_global_pairs=sc.n_global_pairs, batch=sc.table_batch))
             t2 = time.perf_counter()
             t_tables += t2 - t1
-            params = [sweep.run_params(robot_cfgs[r.robot], r.noise_seed, slot[r.world])
+            params = [run_params(robot_cfgs[r.robot], r.noise_seed, slot[r.world])
                       for r in live]
             params += [params[-1]] * (chunk_runs - len(params))
-            m, _ = fn(stacked, tables, sweep.stack_params(params))
+            m, _ = fn(stacked, tables, stack_params(params))
             m = jax.device_get(m)
             del tables, stacked
             t_roll += time.perf_counter() - t2
         metrics = {}
         for k, r in enumerate(live):
-            metrics[r] = sweep.run_metrics(m, k)
+            metrics[r] = job_metrics.run_metrics(m, k)
         for r in chunk:
             row = {"world_seed": r.world_seed, "robot": r.robot, "noise_seed": r.noise_seed,
                    "narrowest_opening": narrow.get(r.world)}
             if r in metrics:
-                row.update({k: metrics[r][k] for k in sweep.METRIC_KEYS + EXTRA_COLUMNS})
+                row.update({k: metrics[r][k] for k in job_metrics.METRIC_KEYS + EXTRA_COLUMNS})
             else:
-                row.update({k: None for k in sweep.METRIC_KEYS + EXTRA_COLUMNS})
+                row.update({k: None for k in job_metrics.METRIC_KEYS + EXTRA_COLUMNS})
                 row["status"] = ["world_failed"]
             rows.append(row)
         done += len(chunk)
@@ -232,7 +236,7 @@ def run_study(cfg: C.Config, sc: C.StudyConf | None = None, *,
     wall = time.perf_counter() - t_start
     timing = {"wall_s": wall, "worlds_s": t_worlds, "tables_s": t_tables, "rollouts_s": t_roll,
               "runs_per_s": len(runs) / wall, "peak_rss_mib": peak_rss_mib(),
-              "compiles": sweep.compile_count(), "backend": jax.default_backend()}
+              "compiles": TRACES["batch_rollout"], "backend": jax.default_backend()}
     summary = summarize(rows, sc, base, timing)
     summary["failed_reasons"] = {str(k): v for k, v in list(failed_reasons.items())[:10]}
     return {"rows": rows, "summary": summary}
@@ -240,7 +244,7 @@ def run_study(cfg: C.Config, sc: C.StudyConf | None = None, *,
 
 def summarize(rows: list[dict], sc: C.StudyConf, base: C.Config, timing: dict) -> dict:
     """Per-robot goal / collision / deadlock counts with Wilson 95% intervals and the means
-    with 95% intervals (sweep.seed_summary) of every metric, plus the study's settings."""
+    with 95% intervals (job_metrics.seed_summary) of every metric, plus the study's settings."""
     per_robot = {}
     for robot in sc.robots:
         rr = [r for r in rows if r["robot"] == robot and r["status"] != ["world_failed"]]
@@ -255,7 +259,7 @@ def summarize(rows: list[dict], sc: C.StudyConf, base: C.Config, timing: dict) -
             k = sum(1 for r in rr if hit(r))
             entry[name] = {"count": k, "rate": k / n if n else None,
                            "wilson95": wilson_interval(k, n)}
-        entry["metrics"] = sweep.seed_summary(rr) if n else {}
+        entry["metrics"] = job_metrics.seed_summary(rr) if n else {}
         per_robot[robot] = entry
     narrow = [r["narrowest_opening"] for r in rows if r["narrowest_opening"] is not None]
     return {
@@ -353,9 +357,9 @@ def fig_study(rows: list[dict], path) -> Path:
     return save(fig, path)
 
 
-def _main_app(cfg) -> None:
-    from hydra.core.hydra_config import HydraConfig
-
+def study_app(cfg) -> None:
+    """The Hydra task of a study (``calm-jax +study=seeds`` or ``calm-jax-study``): run it,
+    write its files, print its summary; config errors exit 2, a study with no run exits 1."""
     c = C.to_config(cfg)
     out = check_output_dir(c.study.out if c.study is not None and c.study.out else
                            HydraConfig.get().runtime.output_dir, "calm_jax.study")
@@ -391,17 +395,13 @@ def _main_app(cfg) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """``python -m calm_jax.study [hydra overrides]``: ``+study=seeds`` unless a study is named."""
-    import hydra
-
-    from calm_jax.cli import CONF_DIR
-
     argv = sys.argv[1:] if argv is None else argv
     if not any(a.lstrip("+").startswith("study=") for a in argv):
         argv = ["+study=seeds", *argv]
     sys.argv = [sys.argv[0], *argv]
     C.register_configs()
-    sweep.setup_process()
-    hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")(_main_app)()
+    runtime.setup_process()
+    hydra.main(version_base="1.3", config_path=C.CONF_DIR, config_name="config")(study_app)()
 
 
 if __name__ == "__main__":

@@ -15,10 +15,10 @@ which reading are data too (:data:`SOURCES`, :data:`READINGS`):
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
+
+from calm_jax.tree import pytree_dataclass
 
 T_MAX = 128
 """Ring-buffer length: the largest progress window T (steps) a run may use."""
@@ -28,7 +28,7 @@ READINGS = ("distance", "rate")
 """Readings of Pi_T over the window (index = ``SupervisorParams.reading``)."""
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class SupervisorParams:
     """Definition 3 parameters. betas, v_maxs (L,); window T and hold T_hold in steps;
     thresholds eta_rel < eta_up [the reading's unit: m over T steps, or m/s], h_rel < h_up
@@ -48,7 +48,7 @@ class SupervisorParams:
     smoothing: jax.Array
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class SupervisorState:
     """level () int32 (0-based), tau () int32 steps elapsed since the last switch (tau(t) of
     Definition 3 is tau + 1 at the next check), t () int32 steps,
@@ -59,11 +59,6 @@ class SupervisorState:
     t: jax.Array
     progress: jax.Array
     history: jax.Array
-
-
-for _cls in (SupervisorParams, SupervisorState):
-    jax.tree_util.register_dataclass(
-        _cls, data_fields=[f.name for f in dataclasses.fields(_cls)], meta_fields=[])
 
 
 def init_state(sp: SupervisorParams, dtype=jnp.float32) -> SupervisorState:
@@ -102,7 +97,7 @@ def step(state: SupervisorState, sp: SupervisorParams, progress, h_hat_min, dt):
     """Record this step's progress signal ``progress`` (:func:`next_progress`), then apply
     Definition 3 with the time step ``dt``; -> (new state, switched ())."""
     hist = state.history.at[jnp.mod(state.t, T_MAX)].set(state.progress)
-    state = dataclasses.replace(state, history=hist,
+    state = state.replace(history=hist,
                                 progress=jnp.asarray(progress, state.progress.dtype),
                                 t=state.t + 1)
     pi_t = progress_metric(state, sp, dt)
@@ -115,5 +110,5 @@ def step(state: SupervisorState, sp: SupervisorParams, progress, h_hat_min, dt):
                           jnp.where(up, jnp.minimum(n_levels - 1, state.level + 1), state.level))
     switched = new_level != state.level
     tau = jnp.where(switched, 0, elapsed)
-    return dataclasses.replace(state, level=new_level.astype(jnp.int32),
+    return state.replace(level=new_level.astype(jnp.int32),
                                tau=tau.astype(jnp.int32)), switched

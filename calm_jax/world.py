@@ -7,15 +7,16 @@ outside the workspace with zero radius and are masked out of every barrier.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-D_ROBOT = 1.414
-"""Effective diagonal size of the 1 m x 1 m square robot (paper Sec. VI-B)."""
+from calm_jax import planner
+from calm_jax.constants import D_ROBOT
+from calm_jax.polyline import point_polyline_distance
+from calm_jax.tree import pytree_dataclass
 
 GAP_WIDTHS = (2.50, 2.35, 2.20, 2.05, 1.90, 1.75)
 """Gap world openings, widest first (DESIGN §2)."""
@@ -23,7 +24,7 @@ GAP_WIDTHS = (2.50, 2.35, 2.20, 2.05, 1.90, 1.75)
 _FAR = 1.0e4  # where padded obstacles and beacons are parked
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class World:
     """One world. Shapes: K obstacles, B beacons, P route waypoints (all padded).
 
@@ -48,14 +49,17 @@ class World:
         return self.centers.shape[-2]
 
     @property
+    def n_beacons(self) -> int:
+        return self.beacons.shape[-2]
+
+    @property
+    def n_route(self) -> int:
+        return self.route.shape[-2]
+
+    @property
     def barrier_radii(self) -> jax.Array:
         """Radius of each barrier's zero level set, r_k + d_robot / 2, shape (K,)."""
         return self.radii + D_ROBOT / 2
-
-
-jax.tree_util.register_dataclass(
-    World, data_fields=[f.name for f in dataclasses.fields(World)], meta_fields=[]
-)
 
 
 def make_world(
@@ -201,7 +205,7 @@ def cluttered_world(seed: int = 0, n_filler: int = 24, obstacle_radius: float = 
     while len(radii) < 10 + n_filler and tries < 20000:
         tries += 1
         c, r = rng.uniform(lo, hi), rng.uniform(0.5, 1.2)
-        if _dist_to_polyline(c, route) < r + D_ROBOT / 2 + 2.0:
+        if point_polyline_distance(c, route) < r + D_ROBOT / 2 + 2.0:
             continue
         gaps = [np.linalg.norm(c - np.array(o)) - r - ro
                 for o, ro in zip(centers, radii, strict=True)]
@@ -211,13 +215,6 @@ def cluttered_world(seed: int = 0, n_filler: int = 24, obstacle_radius: float = 
         radii.append(r)
     return make_world(centers, radii, beacons, lo=lo, hi=hi, start=route[0], goal=route[-1],
                       route=route)
-
-
-def _dist_to_polyline(p, route):
-    a, b = route[:-1], route[1:]
-    d = b - a
-    t = np.clip(np.sum((p - a) * d, -1) / np.sum(d * d, -1), 0, 1)
-    return float(np.min(np.linalg.norm(a + t[:, None] * d - p, axis=-1)))
 
 
 WORLD_BUILDERS = {
@@ -243,8 +240,8 @@ def build_world(world_conf) -> World:
             route[0] = p
         else:  # the goal and its padding copies
             route[np.all(route == route[-1], axis=-1)] = p
-        world = dataclasses.replace(world, **{name: jnp.asarray(p)})
-    return dataclasses.replace(world, route=jnp.asarray(route))
+        world = world.replace(**{name: jnp.asarray(p)})
+    return world.replace(route=jnp.asarray(route))
 
 
 def geometry_problems(world: World) -> list[str]:
@@ -282,11 +279,6 @@ def pad_world(world: World, n_obstacles: int, n_beacons: int, n_route: int) -> W
     return make_world(np.asarray(w.centers)[m], np.asarray(w.radii)[m],
                       np.asarray(w.beacons)[bm], w.lo, w.hi, w.start, w.goal, route,
                       n_obstacles=n_obstacles, n_beacons=n_beacons, n_route=n_route)
-
-
-def stack_worlds(worlds: Sequence[World]) -> World:
-    """Stack equally padded worlds along a new leading batch axis."""
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *worlds)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -339,15 +331,6 @@ def narrowest_opening(world: World, route=None) -> float:
     return float(np.min(gaps)) if len(gaps) else float("inf")
 
 
-def _polyline_dist(p, poly):
-    """Distance of points p (..., 2) to a polyline (S+1, 2); -> (...,)."""
-    a, b = poly[:-1], poly[1:]
-    d = b - a
-    w = p[..., None, :] - a
-    t = np.clip(np.sum(w * d, -1) / np.sum(d * d, -1), 0, 1)
-    return np.min(np.linalg.norm(w - t[..., None] * d, axis=-1), axis=-1)
-
-
 def _gaps_ok(c, r, cs, rs, min_opening):
     """A new circle (c, r) against placed ones (cs, rs): every surface gap is either closed for
     the robot (< d_robot: the barrier discs overlap) or at least min_opening wide."""
@@ -361,8 +344,6 @@ def random_world_problems(min_opening: float, n_obstacles: int,
                           n_pinches: int = RANDOM_N_PINCHES) -> list[str]:
     """Why :func:`random_cluttered_world` can build no world for these settings, whatever the
     seed (empty if it can): "name = value: reason" per problem."""
-    from calm_jax import planner
-
     p = []
     least = D_ROBOT + 2 * planner.PLAN_CLEARANCE
     if not min_opening >= least:
@@ -397,8 +378,6 @@ def random_cluttered_world(seed: int = 0, *, min_opening: float = 1.75,
     attempt is redrawn, up to ``max_tries``). Shapes are fixed by the arguments (K =
     n_obstacles, B = 2 n_pinches, P = n_route or planner.N_ROUTE), so worlds stack as they are.
     """
-    from calm_jax import planner
-
     problems = random_world_problems(min_opening, n_obstacles, n_pinches)
     if problems:
         raise ValueError("; ".join(problems))
@@ -414,7 +393,7 @@ def random_cluttered_world(seed: int = 0, *, min_opening: float = 1.75,
 
         def fits(cc, rr, cs=cs, rs=rs, corridor=corridor):
             return (np.all(cc >= lo) and np.all(cc <= hi)
-                    and _polyline_dist(cc, corridor) - rr >= min_opening / 2 - 1e-9
+                    and point_polyline_distance(cc, corridor) - rr >= min_opening / 2 - 1e-9
                     and min(np.linalg.norm(cc - start), np.linalg.norm(cc - goal))
                     >= rr + D_ROBOT / 2 + 0.5
                     and _gaps_ok(cc, rr, cs, rs, min_opening))

@@ -1,9 +1,10 @@
-# calm-jax: one run of the CALM-CBF simulator (DESIGN §5). Groups: world, robot, perception,
-# supervisor, sim, experiment. Schema: calm_jax.config.Config (typos and wrong types fail here).
+# calm-jax: one run of the CALM-CBF simulator (DESIGN §5). Groups: world, robot, dynamics,
+# perception, supervisor, sim, experiment. Schema: calm_jax.config.Config (typos and wrong types fail here).
 defaults:
   - calm_schema
   - world: gap
   - robot: r0
+  - dynamics: single_integrator
   - perception: default
   - supervisor: default
   - sim: default

@@ -28,9 +28,10 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
 from calm_jax import config as C
-from calm_jax import diff, plots, sweep
-from calm_jax.cli import CONF_DIR
+from calm_jax import diff, plots, runtime, sweep
 from calm_jax.results import write_atomic, write_json
+from calm_jax.sharding import stack_params
+from calm_jax.validate import validate
 
 
 @dataclass
@@ -75,14 +76,14 @@ def evaluate(cfg: C.Config, seed0: int, n: int) -> dict:
             "min_true_h": min(r["min_true_h"] for r in rows), "n": n}
 
 
-@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="tune")
+@hydra.main(version_base="1.3", config_path=C.CONF_DIR, config_name="tune")
 def main(app) -> None:
     tc: TuneConf = OmegaConf.to_object(app.tune)
-    cfg = C.validate(C.to_config(app.run))
+    cfg = validate(C.to_config(app.run))
     out = Path(tc.out or HydraConfig.get().runtime.output_dir)
-    say = sweep.default_progress
-    g = sweep.build_group([(i, C.replace(cfg, seed=i)) for i in range(tc.train_seeds)])
-    params = sweep.stack_params(g.params)
+    say = runtime.default_progress
+    g = sweep.seed_group(cfg, tc.train_seeds)
+    params = stack_params(g.params)
     p0 = jax.tree.map(lambda a: a[0], params)
     theta = diff.init_theta(p0, g.static.dt)
     vg = diff.value_and_grad(g.static)
@@ -103,7 +104,7 @@ def main(app) -> None:
         say(f"step {k + 1}/{tc.steps}: loss {value:.4f} ({step_s[-1]:.1f} s)")
     tuned = tuned_config(cfg, diff.apply_theta(p0, theta, g.static.dt))
     before = evaluate(cfg, tc.test_seed0, tc.test_seeds)
-    after = evaluate(C.validate(tuned), tc.test_seed0, tc.test_seeds)
+    after = evaluate(validate(tuned), tc.test_seed0, tc.test_seeds)
     keys = ["t_goal", "reached", "collisions", "c_eff", "cbf_active_pct", "min_true_h"]
     buf = io.StringIO()
     w = csv.writer(buf)

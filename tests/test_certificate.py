@@ -6,7 +6,7 @@ import pytest
 
 from calm_jax import certificate as cert
 from calm_jax import config as C
-from calm_jax import sweep
+from calm_jax import job_metrics, sweep
 
 
 def test_bits_round_trip_and_every_precondition_is_named():
@@ -57,9 +57,9 @@ def test_each_precondition_voids_exactly_its_runs(runs, case):
 
 
 def test_seed_summary_gives_the_certified_rate_a_wilson_interval():
-    rows = [{k: 0.0 for k in sweep.METRIC_KEYS + ("final_progress", "mean_margin")}
+    rows = [{k: 0.0 for k in job_metrics.METRIC_KEYS + ("final_progress", "mean_margin")}
             | {"certified": c, "reached_goal": True, "collided": False} for c in (1, 1, 1, 0)]
-    s = sweep.seed_summary(rows)
+    s = job_metrics.seed_summary(rows)
     assert s["certified"]["mean"] == 0.75 and s["certified"]["n"] == 4
     lo, hi = s["certified"]["ci95"]
     assert 0.0 < lo < 0.75 < hi < 1.0

@@ -1,5 +1,6 @@
 """Config validation: clear errors naming field and value, before any compilation."""
 
+import dataclasses
 import subprocess
 import sys
 
@@ -7,6 +8,7 @@ import pytest
 
 from calm_jax import config as C
 from calm_jax import sweep
+from calm_jax.validate import validate
 
 
 @pytest.mark.parametrize("changes, field", [
@@ -33,8 +35,31 @@ from calm_jax import sweep
 def test_bad_values_name_the_field_and_value(changes, field):
     cfg = C.replace(C.Config(), **changes)
     with pytest.raises(C.ConfigError) as e:
-        C.validate(cfg)
+        validate(cfg)
     assert any(p.startswith(field) for p in e.value.problems), e.value.problems
+
+
+def test_every_field_declares_its_rule_beside_it():
+    """A job field's check is declared with the field (calm_jax.config.checked): a field added
+    without one fails here; a "cross" field names the fields it is checked with."""
+    from calm_jax.validate import CHECKS, RULES
+
+    for sec in ("world", "robot", "dynamics", "perception", "supervisor", "sim"):
+        for f in dataclasses.fields(getattr(C.Config(), sec)):
+            assert f"{sec}.{f.name}" in RULES, f"{sec}.{f.name}"
+    assert {"seed", "seeds"} <= set(RULES) and not any(p.startswith("study") for p in RULES)
+    for r in RULES.values():
+        if r.check == "cross":
+            assert r.args and all(a in RULES for a in r.args), r
+        else:
+            assert r.check in CHECKS and r.why and "{" not in r.why, r
+
+
+def test_the_schema_imports_no_jax():
+    code = ("import sys, calm_jax.config; "
+            "assert not [m for m in sys.modules if m.split('.')[0] in ('jax', 'numpy') "
+            "or m in ('calm_jax.world', 'calm_jax.validate')], sorted(sys.modules)")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
 
 def test_start_inside_an_obstacle_is_reported_with_its_geometry():
@@ -59,23 +84,22 @@ def test_invalid_job_does_not_stop_the_others():
     ("perception.sigma_min=0.5", "perception.sigma_min = 0.5"),
     ("robot.name=r9", "robot.name = 'r9'"),
 ])
-def test_cli_exits_nonzero_with_a_one_line_error(tmp_path, arg, field):
-    """The CLI stops before compiling anything: exit code 2 and one line per problem."""
-    proc = subprocess.run(
-        [sys.executable, "-m", "calm_jax.cli", arg, f"hydra.run.dir={tmp_path}"],
-        capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2, proc.stderr
-    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("calm-jax: config error:")]
-    assert len(lines) == 1 and field in lines[0], proc.stderr
+def test_cli_exits_nonzero_with_a_one_line_error(run_app, capsys, tmp_path, arg, field):
+    """The CLI stops before compiling anything: exit code 2 and one line per problem (the app
+    run in-process; tests/test_fuzz_config.py starts the console script itself)."""
+    assert run_app(arg, f"hydra.run.dir={tmp_path}") == 2
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith("calm-jax: config error:")]
+    assert len(lines) == 1 and field in lines[0], err
     assert not (tmp_path / "metrics.json").exists()
 
 
 def test_gamma_dt_error_names_both_fields():
     with pytest.raises(C.ConfigError) as e:
-        C.validate(C.replace(C.Config(), **{"robot.gamma": 20.0, "sim.dt": 0.1}))
+        validate(C.replace(C.Config(), **{"robot.gamma": 20.0, "sim.dt": 0.1}))
     (msg,) = [p for p in e.value.problems if p.startswith("robot.gamma")]
     assert "sim.dt" in msg and "< 1" in msg
-    C.validate(C.replace(C.Config(), **{"robot.gamma": 49.0}))  # gamma dt = 0.98 is valid
+    validate(C.replace(C.Config(), **{"robot.gamma": 49.0}))  # gamma dt = 0.98 is valid
 
 
 @pytest.mark.parametrize("argv", [["--out", "/proc/nope"], ["--out", "/dev/null/x"]])

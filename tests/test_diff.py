@@ -9,16 +9,17 @@ from jax.flatten_util import ravel_pytree
 
 from calm_jax import config as C
 from calm_jax import diff, sweep
+from calm_jax.sharding import stack_params
 
 
 @pytest.fixture(scope="module", params=["r0", "r1", "r2"])
 def problem(request):
     """A short rollout next to the first opening, where the filter is active."""
-    cfg = C.validate(C.replace(C.Config(), **{
+    cfg = C.replace(C.Config(), **{
         "robot.name": request.param, "sim.horizon": 0.6, "world.start": [2.6, 0.3],
-        "robot.eps_scale": 1.2}))
-    g = sweep.build_group([(i, C.replace(cfg, seed=i)) for i in range(3)])
-    params = sweep.stack_params(g.params)
+        "robot.eps_scale": 1.2})
+    g = sweep.seed_group(cfg, 3)
+    params = stack_params(g.params)
     theta = diff.init_theta(jax.tree.map(lambda a: a[0], params), g.static.dt)
     return g, params, theta
 

@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 from calm_jax import config as C
 from calm_jax import sweep
 from calm_jax.study import run_study
+from calm_jax.validate import validate
 
 
 def _study(n_worlds, seeds, horizon):
@@ -95,7 +96,7 @@ def test_certified_runs_never_collide(drawn):
     robots), run as one batch: no certified run collides, and the test is not vacuous (some
     certified runs pass within 0.5 m of an obstacle)."""
     places = [(w, s) for w in _STARTS for s in _STARTS[w]]
-    cfgs = [_anchor()] + [C.validate(C.replace(c, **{"world.name": places[i % 12][0],
+    cfgs = [_anchor()] + [validate(C.replace(c, **{"world.name": places[i % 12][0],
                                                       "world.start": places[i % 12][1]}))
                           for i, c in enumerate(drawn)]
     results = sweep.run_configs(cfgs)

@@ -1,5 +1,5 @@
-"""The general planner (clearance-weighted grid Dijkstra + shortcutting), the route openings and
-the random cluttered worlds."""
+"""The general planner (clearance-weighted grid Dijkstra + shortcutting), its polyline geometry,
+the route openings and the random cluttered worlds."""
 
 import dataclasses
 
@@ -10,6 +10,8 @@ from hypothesis import strategies as st
 
 from calm_jax import config as C
 from calm_jax.planner import N_ROUTE, PLAN_CLEARANCE, plan_route, plan_world, segment_clearance
+from calm_jax.polyline import point_polyline_distance
+from calm_jax.validate import validate
 from calm_jax.world import (
     CLUTTERED_OPENINGS,
     D_ROBOT,
@@ -36,6 +38,34 @@ def _dense_min_h(route, centers, radii, step=0.01):
     p = np.concatenate(pts)
     d = np.linalg.norm(p[:, None] - np.asarray(centers)[None], axis=-1)
     return float(np.min(d - (np.asarray(radii) + D_ROBOT / 2)))
+
+
+_coord = st.floats(-5.0, 5.0, allow_nan=False, allow_infinity=False)
+_xy = st.tuples(_coord, _coord)
+
+
+@settings(deadline=None, max_examples=50, derandomize=True)
+@given(st.lists(_xy, min_size=2, max_size=6), st.lists(_xy, min_size=1, max_size=12))
+def test_point_polyline_distance_matches_dense_sampling(poly, points):
+    """Against the nearest of 1001 samples per segment (a zero-length segment is its point):
+    the exact distance is a lower bound and within half a sample step of it."""
+    poly, p = np.array(poly), np.array(points)
+    dist = point_polyline_distance(p, poly)
+    assert dist.shape == (len(p),)
+    samples = np.concatenate([a + np.linspace(0.0, 1.0, 1001)[:, None] * (b - a)
+                              for a, b in zip(poly[:-1], poly[1:], strict=True)])
+    brute = np.min(np.linalg.norm(p[:, None] - samples[None], axis=-1), axis=-1)
+    half_step = np.max(np.linalg.norm(np.diff(poly, axis=0), axis=-1)) / 1000 / 2
+    assert np.all(dist <= brute + 1e-9)
+    assert np.all(brute <= dist + half_step + 1e-9)
+    # vectorised over any leading shape, equal to the point-by-point values
+    assert np.array_equal(point_polyline_distance(p[:, None, None], poly), dist[:, None, None])
+    assert np.array_equal([point_polyline_distance(q, poly) for q in p], dist)
+    # a segment's clearance from a circle of radius 0 is the same point-segment distance
+    np.testing.assert_allclose(
+        [np.min([segment_clearance(a, b, q[None], [0.0])
+                 for a, b in zip(poly[:-1], poly[1:], strict=True)]) for q in p],
+        dist, rtol=0, atol=1e-12)
 
 
 @st.composite
@@ -148,10 +178,17 @@ def test_random_worlds_are_seeded_and_share_shapes():
 
 def test_random_world_is_a_registered_world_name():
     assert "random" in WORLD_BUILDERS
-    cfg = C.validate(C.replace(C.Config(), **{"world.name": "random", "world.table_seed": 3}))
+    cfg = validate(C.replace(C.Config(), **{"world.name": "random", "world.table_seed": 3}))
     assert cfg.world.name == "random"
 
 
 def test_impossible_minimum_opening_is_an_error():
     with pytest.raises(ValueError, match="min_opening"):
         random_cluttered_world(0, min_opening=1.0)
+
+
+def test_a_one_row_grid_plans_or_fails_without_raising():
+    """A workspace one planner cell high: the diagonal neighbours of a single grid row are
+    empty slices (the planner returns a result, it never raises)."""
+    plan = plan_route([(5.0, 1.0)], [0.1], (0, 0), (10, 0.05), (0, 0.0), (10, 0.0))
+    assert plan.ok and plan.route.shape == (N_ROUTE, 2)

@@ -8,7 +8,9 @@ import pytest
 
 from calm_jax import config as C
 from calm_jax import sweep
+from calm_jax.job_metrics import METRIC_KEYS
 from calm_jax.rollout import TRACES
+from calm_jax.sharding import stack_params
 
 SHORT = {"sim.horizon": 0.4, "sim.record": True}
 
@@ -18,7 +20,7 @@ def _cfg(**changes):
 
 
 def _check_finite_metrics(m):
-    for k in sweep.METRIC_KEYS:
+    for k in METRIC_KEYS:
         assert k in m
         v = m[k]
         assert v is None or isinstance(v, bool) or math.isfinite(v), (k, v)
@@ -104,14 +106,14 @@ def test_early_exit_and_tiling_match_the_full_horizon_scan():
 
     cfgs = [_cfg(**{"robot.name": r, "seed": s, "sim.horizon": 24.0,
                     "world.start": [17.0, 0.0]}) for r in ("r0", "r2") for s in (0, 1)]
-    g = sweep.build_group([(i, C.validate(c)) for i, c in enumerate(cfgs)])
-    params = sweep.stack_params(g.params)
+    g = sweep.build_group(sweep.validated_jobs(cfgs))
+    params = stack_params(g.params)
     fast, _ = batch_rollout(g.static)(g.worlds, g.tables, params)
     full, _ = batch_rollout(dataclasses.replace(g.static, early_exit=False))(
         g.worlds, g.tables, params)
     tiled, _ = batch_rollout(dataclasses.replace(g.static, tile=2))(g.worlds, g.tables, params)
     assert np.asarray(fast["deadlocked"]).any() and np.asarray(fast["reached_goal"]).any()
-    for k in sweep.METRIC_KEYS + ("status", "soft_time", "soft_violation"):
+    for k in METRIC_KEYS + ("status", "soft_time", "soft_violation"):
         a, b, t = np.asarray(fast[k]), np.asarray(full[k]), np.asarray(tiled[k])
         if k.startswith("soft_"):  # float sums whose order XLA may fuse differently per
             # program and batch shape: equal to rounding; every metric is bit-identical

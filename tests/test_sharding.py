@@ -13,11 +13,11 @@ import pytest
 SCRIPT = """
 import json, jax, numpy as np
 jax.config.update("jax_enable_x64", True)
-from calm_jax import config as C, sweep
+from calm_jax import config as C, sharding, sweep
 cfgs = [C.replace(C.Config(), **{"robot.name": r, "seed": s, "sim.horizon": 0.4})
         for r in ("r0", "r1", "r2") for s in range(86)]  # 258 runs, padded to 512
 res = sweep.run_configs(cfgs)
-split = len(sweep.shard_runs(np.zeros(512)).sharding.device_set)
+split = len(sharding.shard_runs(np.zeros(512)).sharding.device_set)
 print(json.dumps({"devices": jax.local_device_count(), "split": split,
                   "metrics": [r.metrics for r in res]}))
 """
@@ -44,17 +44,17 @@ def test_four_host_devices_match_one():
 
 
 def test_enable_host_devices_sets_xla_flags_once(monkeypatch):
-    from calm_jax import sweep
+    from calm_jax import runtime
 
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_foo=1")
     monkeypatch.delenv("CALM_JAX_HOST_DEVICES", raising=False)
-    assert sweep.enable_host_devices(6) == 4  # a power of two divides the padded batches
+    assert runtime.enable_host_devices(6) == 4  # a power of two divides the padded batches
     assert os.environ["XLA_FLAGS"] == "--xla_cpu_foo=1 --xla_force_host_platform_device_count=4"
-    sweep.enable_host_devices(8)  # a count already set is left alone
+    runtime.enable_host_devices(8)  # a count already set is left alone
     assert os.environ["XLA_FLAGS"].count("device_count") == 1
     monkeypatch.setenv("XLA_FLAGS", "")
     monkeypatch.setenv("CALM_JAX_HOST_DEVICES", "off")
-    assert sweep.enable_host_devices() == 1 and os.environ["XLA_FLAGS"] == ""
+    assert runtime.enable_host_devices() == 1 and os.environ["XLA_FLAGS"] == ""
     monkeypatch.setenv("CALM_JAX_HOST_DEVICES", "many")
     with pytest.raises(ValueError, match="CALM_JAX_HOST_DEVICES = 'many'"):
-        sweep.enable_host_devices()
+        runtime.enable_host_devices()

@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 
 from calm_jax import config as C
-from calm_jax import study, sweep
+from calm_jax import study, sweep, tree
+from calm_jax.intervals import wilson_interval
+from calm_jax.job_metrics import METRIC_KEYS
 from calm_jax.rollout import TRACES
-from calm_jax.stats import wilson_interval
 from calm_jax.world import narrowest_opening, random_cluttered_world
 
 SC = C.StudyConf(n=12, robots=["r0", "r1", "r2"], seeds_per_world=2, world_seed=5, seed=3,
@@ -53,7 +54,7 @@ def test_tiny_study_writes_csv_summary_and_figure(tiny):
         lo, hi = e["reached_goal"]["wilson95"]
         assert 0.0 <= lo <= e["reached_goal"]["rate"] <= hi <= 1.0
         assert e["collided"]["count"] == 0
-        assert set(sweep.METRIC_KEYS) <= set(e["metrics"])
+        assert set(METRIC_KEYS) <= set(e["metrics"])
     assert s["timing"]["peak_rss_mib"] > 0
     png = paths["figure"].read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
@@ -69,7 +70,7 @@ def test_study_metrics_equal_run_configs(tiny):
         ref = sweep.run_configs(cfgs)
         for row, rr in zip(rows, ref, strict=True):
             assert rr.error is None
-            for k in sweep.METRIC_KEYS:
+            for k in METRIC_KEYS:
                 a, b = row[k], rr.metrics[k]
                 if isinstance(b, float) and not isinstance(b, bool):
                     assert a == pytest.approx(b, rel=1e-9, abs=1e-9), (ws, row["robot"], k)
@@ -82,11 +83,10 @@ def test_batched_tables_equal_build_tables():
     """Same key, same world: the batched build (the study's settings, so its compiled builder
     is shared with the study fixture) equals build_tables."""
     from calm_jax.lipschitz import build_tables
-    from calm_jax.world import stack_worlds
 
     w = random_cluttered_world(2)
     wc = BASE.world
-    t = study.build_tables_batched([2], stack_worlds([w]), wc.cell, wc.n_pairs,
+    t = study.build_tables_batched([2], tree.stack([w]), wc.cell, wc.n_pairs,
                                    n_global_pairs=SC.n_global_pairs, batch=SC.table_batch)
     ref = build_tables(jax.random.key(2), w, wc.cell, wc.n_pairs,
                        n_global_pairs=SC.n_global_pairs)
@@ -119,7 +119,7 @@ def test_a_study_where_no_world_can_be_built_exits_1_with_the_reasons(monkeypatc
     monkeypatch.setattr(study, "random_cluttered_world", never)
     cfg = C.replace(BASE, study=dataclasses.replace(SC, out=str(tmp_path), figure=False))
     with pytest.raises(SystemExit) as e:
-        study._main_app(cfg)
+        study.study_app(cfg)
     assert e.value.code == 1
     err = capsys.readouterr().err
     assert "worlds could not be built" in err and "no layout for seed" in err

@@ -1,0 +1,84 @@
+"""A job's metrics as written to ``metrics.json`` (DESIGN §5): the per-run metric keys, the
+conversion of a batch's arrays to Python values, the summary over a job's seeds and the fields
+that identify a job (host-side, plain Python and numpy)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from calm_jax import config as C
+from calm_jax.certificate import failed_names
+from calm_jax.intervals import wilson_interval
+from calm_jax.status import status_names
+
+METRIC_KEYS = ("reached_goal", "collided", "min_true_h", "c_eff", "cbf_active_frac",
+               "mean_intervention", "t_goal", "n_switches", "mean_beta", "infeasible_steps",
+               "p1_violation_frac", "certified")
+"""The per-run metrics of DESIGN §5 and ``certified`` (plus identifying fields added per job, and
+``certificate``: the names of the guarantee's preconditions that failed)."""
+PROPORTIONS = ("reached_goal", "collided", "certified")
+"""Boolean metrics: their seed summary is a rate with a Wilson interval."""
+EXTRA_KEYS = ("final_progress", "mean_margin")
+"""Per-run diagnostics written beside the metric keys (and summarised over seeds)."""
+
+
+def to_python(v):
+    """A 0-d array as a Python bool, int or float (NaN -> None, JSON's null)."""
+    v = np.asarray(v)
+    if v.dtype == bool:
+        return bool(v)
+    if np.issubdtype(v.dtype, np.integer):
+        return int(v)
+    f = float(v)
+    return None if math.isnan(f) else f
+
+
+def identifying_fields(cfg: C.Config) -> dict:
+    """The config fields that identify a job in metrics.json and summary.csv."""
+    return {"world": cfg.world.name, "robot": cfg.robot.name, "seed": cfg.seed,
+            "sigma_max": cfg.perception.sigma_max, "gamma": cfg.robot.gamma,
+            "T": cfg.supervisor.T, "T_hold": cfg.supervisor.T_hold,
+            "eta_rel": cfg.supervisor.eta_rel, "eta_up": cfg.supervisor.eta_up,
+            "h_rel": cfg.supervisor.h_rel, "h_up": cfg.supervisor.h_up,
+            "experiment": cfg.experiment}
+
+
+def run_metrics(m: dict, i: int) -> dict:
+    """Python metrics of run i of a batch (DESIGN §5 keys, the certificate, status names)."""
+    out = {k: to_python(m[k][i]) for k in METRIC_KEYS}
+    out["certificate"] = failed_names(m["certificate"][i])
+    out["status"] = status_names(int(m["status"][i]))
+    for k in EXTRA_KEYS:
+        out[k] = to_python(m[k][i])
+    return out
+
+
+def seed_summary(rows: list[dict]) -> dict:
+    """Mean and 95% interval of every metric over a job's seeds: Wilson for the proportions
+    (:data:`PROPORTIONS`), the normal approximation for the rest."""
+    out = {}
+    for k in METRIC_KEYS + EXTRA_KEYS:
+        vals = np.array([np.nan if r[k] is None else float(r[k]) for r in rows])
+        ok = vals[~np.isnan(vals)]
+        if len(ok) == 0:
+            out[k] = {"mean": None, "ci95": None, "n": 0}
+            continue
+        if k in PROPORTIONS:
+            out[k] = {"mean": float(ok.mean()), "ci95": wilson_interval(int(ok.sum()), len(ok)),
+                      "n": len(ok)}
+            continue
+        half = 1.96 * ok.std(ddof=1) / math.sqrt(len(ok)) if len(ok) > 1 else 0.0
+        out[k] = {"mean": float(ok.mean()), "ci95": [float(ok.mean() - half),
+                                                     float(ok.mean() + half)], "n": len(ok)}
+    return out
+
+
+def job_metrics(cfg: C.Config, rows: list[dict]) -> dict:
+    """A job's metrics.json content from its per-seed rows: the identifying fields and the one
+    row (seeds = 1), or every row and their summary (seeds > 1)."""
+    ident = identifying_fields(cfg)
+    if cfg.seeds == 1:
+        return {**ident, **rows[0]}
+    return {**ident, "seeds": rows, "n_seeds": len(rows), "summary": seed_summary(rows)}

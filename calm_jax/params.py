@@ -1,0 +1,118 @@
+"""What a run is given: :class:`RunParams` (array leaves, batched and swept as data) and
+:class:`Static` (the compiled program's signature), and how a validated config becomes them.
+
+The group key of a config (:func:`group_key`) is its :class:`Static` with the window left
+open plus the shapes of its parameters and tables: configs with equal keys share one
+compiled rollout, whose window is the largest any of them needs (:func:`window_for`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from calm_jax import config as C
+from calm_jax.constants import ROBOT_NAMES
+from calm_jax.dynamics import SINGLE_INTEGRATOR, Dynamics, make_dynamics
+from calm_jax.lipschitz import window_size
+from calm_jax.perception import Perception
+from calm_jax.supervisor import READINGS, SOURCES, SupervisorParams
+from calm_jax.tree import pytree_dataclass
+
+
+@pytree_dataclass
+class RunParams:
+    """Per-run parameters (all array leaves; batch them with a leading axis).
+
+    variant () int32: R0, R1 or R2 (:data:`calm_jax.constants.ROBOT_NAMES`). seed () int32: the
+    run's key is fold_in(key(0), seed). world_index () int32 into the stacked worlds. gamma ():
+    alpha(h) = gamma h. eps_scale (): multiplies the error radius (>= 1 keeps P1). gain ():
+    nominal controller gain. tables_certified () bool: the world's constants and tables were
+    built certified (only read by the run's certificate).
+    """
+
+    variant: jax.Array
+    seed: jax.Array
+    world_index: jax.Array
+    gamma: jax.Array
+    eps_scale: jax.Array
+    gain: jax.Array
+    perception: Perception
+    supervisor: SupervisorParams
+    tables_certified: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Static:
+    """What changes the compiled program: the dynamics, horizon and sizes (hashable)."""
+
+    n_steps: int = 3000
+    dt: float = 0.02
+    working_set: int = 4
+    window: int = 4
+    deadlock_steps: int = 250
+    deadlock_progress: float = 0.25
+    goal_tolerance: float = 0.25
+    record: bool = False
+    early_exit: bool = True  # stop once a run is done (a while loop: not reverse-differentiable)
+    tile: int = 1024  # batches of several tiles run tile by tile (see batch_rollout)
+    dynamics: Dynamics = SINGLE_INTEGRATOR
+
+
+def static_for(cfg: C.Config, window: int = 0) -> Static:
+    """The compile-time signature of a validated config's runs for an envelope window size
+    (0: not chosen yet, as in :func:`group_key`)."""
+    sim = cfg.sim
+    return Static(
+        n_steps=int(round(sim.horizon / sim.dt)), dt=float(sim.dt),
+        working_set=int(sim.working_set),
+        window=window, deadlock_steps=int(round(sim.deadlock_time / sim.dt)),
+        deadlock_progress=float(sim.deadlock_progress),
+        goal_tolerance=float(sim.goal_tolerance), record=bool(sim.record),
+        dynamics=make_dynamics(cfg.dynamics.name))
+
+
+def group_key(cfg: C.Config) -> tuple:
+    """Configs with equal keys run in one compiled call: the static signature (window open)
+    and the shapes it does not hold (table cell and pairs, supervisor levels)."""
+    return (static_for(cfg), float(cfg.world.cell), int(cfg.world.n_pairs),
+            len(cfg.supervisor.betas))
+
+
+def half_width(cfg: C.Config) -> float:
+    """Largest half-width of the active-cell box (eq. 12): eps_max * eps_scale + 2 dt v_max."""
+    pe = cfg.perception
+    return (pe.confidence * pe.sigma_max * cfg.robot.eps_scale
+            + 2 * cfg.sim.dt * max(cfg.supervisor.v_maxs))
+
+
+def window_for(cfgs: list[C.Config], cell: float) -> int:
+    """The static window (cells per axis) covering the active box of every config."""
+    return window_size(cell, max(half_width(c) for c in cfgs))
+
+
+def run_params(cfg: C.Config, seed: int, world_index: int) -> RunParams:
+    """The array parameters of one run of a validated config (host-side numpy leaves)."""
+    fdt = jnp.zeros(()).dtype  # float32, or float64 under jax_enable_x64
+
+    def f32(v):
+        return np.asarray(v, dtype=fdt)
+
+    def i32(v):
+        return np.asarray(v, dtype=np.int32)
+
+    pe, s, r = cfg.perception, cfg.supervisor, cfg.robot
+    return RunParams(
+        variant=i32(ROBOT_NAMES.index(r.name)), seed=i32(seed), world_index=i32(world_index),
+        gamma=f32(r.gamma), eps_scale=f32(r.eps_scale), gain=f32(r.gain),
+        perception=Perception(f32(pe.sigma_min), f32(pe.sigma_max), f32(pe.s_max),
+                              f32(pe.confidence), f32(pe.noise_trunc)),
+        supervisor=SupervisorParams(
+            betas=f32(s.betas), v_maxs=f32(s.v_maxs), window=i32(s.T), hold=i32(s.T_hold),
+            eta_rel=f32(s.eta_rel), eta_up=f32(s.eta_up), h_rel=f32(s.h_rel), h_up=f32(s.h_up),
+            source=i32(SOURCES.index(s.progress_source)), reading=i32(READINGS.index(s.progress)),
+            smoothing=f32(s.progress_smoothing)),
+        tables_certified=np.asarray(bool(cfg.world.certified)))

@@ -1,0 +1,85 @@
+"""The package's module graph: no import cycles (function-level imports included), a lazy
+``calm_jax`` package, and a jax-free Hydra plugin scan."""
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+PKG = Path(__file__).resolve().parent.parent / "calm_jax"
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(PKG.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph() -> dict[str, set[str]]:
+    """calm_jax module -> the calm_jax modules it imports anywhere in its source (a submodule
+    import also runs its parent packages, except those the importer itself lies in)."""
+    modules = {_module_name(p): p for p in PKG.rglob("*.py")}
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                targets = [f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in modules
+                           else node.module for a in node.names]
+            else:
+                continue
+            for t in targets:
+                if not t.startswith("calm_jax"):
+                    continue
+                parts = t.split(".")
+                for i in range(2, len(parts) + 1):  # parent packages, then the module
+                    dep = ".".join(parts[:i])
+                    if dep in modules and dep != name and not name.startswith(dep + "."):
+                        deps.add(dep)
+        graph[name] = deps
+    return graph
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import cycle of the graph (as a path that returns to its start), or None."""
+    state: dict[str, int] = {}  # 1: on the stack, 2: done
+    stack: list[str] = []
+
+    def visit(m):
+        state[m] = 1
+        stack.append(m)
+        for d in sorted(graph.get(m, ())):
+            if state.get(d) == 1:
+                return stack[stack.index(d):] + [d]
+            if d not in state and (c := visit(d)):
+                return c
+        stack.pop()
+        state[m] = 2
+        return None
+
+    for m in sorted(graph):
+        if m not in state and (c := visit(m)):
+            return c
+    return None
+
+
+def test_find_cycle_finds_a_planted_cycle():
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": set()}) is None
+
+
+def test_calm_jax_has_no_import_cycles():
+    graph = import_graph()
+    assert "calm_jax.rollout" in graph and "calm_jax.step" in graph["calm_jax.rollout"]
+    assert find_cycle(graph) is None, " -> ".join(find_cycle(graph))
+
+
+def test_package_and_plugin_scan_do_not_import_jax():
+    """``import calm_jax`` (lazy exports) and the launcher's modules, which Hydra's plugin scan
+    imports for every app, start without JAX."""
+    code = ("import sys, calm_jax, calm_jax.results, calm_jax.handoff, "
+            "hydra_plugins.calm_batched_launcher.batched_launcher; "
+            "assert 'jax' not in sys.modules, sorted(m for m in sys.modules if 'jax' in m); "
+            "assert callable(calm_jax.safety_filter)")
+    subprocess.run([sys.executable, "-c", code], check=True)
