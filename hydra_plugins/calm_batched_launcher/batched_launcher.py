@@ -5,46 +5,36 @@ calm_jax job configs at once to :func:`calm_jax.sweep.run_configs` (validation, 
 static signature, ONE jit-compiled vmapped rollout per group), then runs each job through
 Hydra's own :func:`hydra.core.utils.run_job`, so every job folder still gets ``.hydra/``, its
 log and ``metrics.json``, callbacks run, and the returned ``JobReturn`` objects are the usual
-ones (an invalid job is FAILED with its ConfigError, the others COMPLETED). Each job's result is
-offered (``calm_jax.sweep.offer``) just before it runs, and its task function takes it by its
-resolved config (``calm_jax.sweep.take_precomputed``).
+ones (an invalid job is FAILED with its ConfigError, the others COMPLETED). Each calm_jax job
+runs inside :func:`calm_jax.handoff.offering` of its precomputed result, which its task function
+takes by its resolved config's key (:func:`calm_jax.handoff.take`). After the jobs it writes
+``summary.csv`` at ``hydra.sweep.dir`` (:mod:`.summary`) and logs how many compilations of the
+batched rollout the sweep made and its wall time.
 
-After the jobs it writes ``summary.csv`` at ``hydra.sweep.dir`` (one row per job, atomically)
-and logs how many compilations of the batched rollout the sweep made and its wall time.
-
-Resume: a job is complete when its folder (``hydra.sweep.dir``/``hydra.sweep.subdir``) holds
-``metrics.json`` and the marker ``complete.json``, which the launcher writes (atomically) only
-AFTER the job's task function returned COMPLETED; the marker records the sha256 of the job's
-identity (:func:`calm_jax.sweep.job_key` of its resolved config) and of every output file
-(``metrics.json``, ``records.npz`` if any). Before batching, every job whose marker matches its
-resolved config and whose files still have the recorded hashes is skipped ("N of M jobs
-already complete, skipped"): it is not simulated again, but still goes through Hydra's
-``run_job`` (its ``.hydra/`` is rewritten, callbacks run) with a task function that returns its
-stored metrics without rewriting them, so its ``summary.csv`` row comes from its stored
-``metrics.json``. A sweep interrupted (Ctrl-C, kill) therefore resumes when the SAME command is
-rerun with the same ``hydra.sweep.dir`` (Hydra's default sweep dir is time-stamped: pass it
-explicitly to resume); a job interrupted between its ``metrics.json`` and its marker is simply
-recomputed. Options (``hydra.launcher.<name>=...``):
+Resume (:mod:`.markers`): a job is complete when its folder holds ``metrics.json`` and the
+marker ``complete.json``, written only AFTER the job COMPLETED, with the sha256 of the job's key
+(:func:`calm_jax.sweep.job_key` of its resolved config) and of its output files. Before
+batching, every job whose marker matches is skipped ("N of M jobs already complete, skipped"):
+it is not simulated again, but still goes through ``run_job`` with a task function that returns
+its stored metrics without rewriting them. A sweep interrupted (Ctrl-C, kill) therefore resumes
+when the SAME command is rerun with the same ``hydra.sweep.dir`` (Hydra's default one is
+time-stamped: pass it explicitly); a job interrupted before its marker is recomputed. The job
+identity is the resolved config only: after changing the simulator's code, rerun with
+``hydra.launcher.rerun=true``. Options (``hydra.launcher.<name>=...``):
 
 - ``rerun`` (default false): true recomputes every job, complete or not.
 - ``summary_file`` (default ``summary.csv``; null: none), ``progress`` (default true).
 
-The job identity is the resolved config only: after changing the simulator's code, force a
-rerun with ``hydra.launcher.rerun=true``.
-
 Configs that are not calm_jax configs (Hydra's own launcher test suites, other apps) are not
 precomputed (and never skipped): their task function just runs, as with the basic launcher.
 
-This module is imported by Hydra's plugin scan, so jax and calm_jax are imported lazily.
+Hydra's plugin scan imports this module: it imports only the jax-free ``calm_jax.handoff`` and
+``calm_jax.results``; jax and the rest of calm_jax are imported when a sweep has calm_jax jobs.
 """
 
 # no `from __future__ import annotations`: Hydra's plugin scan executes this module before
 # it is in sys.modules, and dataclasses cannot resolve string annotations then.
 import copy
-import csv
-import hashlib
-import io
-import json
 import logging
 import os
 import time
@@ -67,16 +57,14 @@ from hydra.plugins.launcher import Launcher
 from hydra.types import HydraContext, TaskFunction
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
+from calm_jax import handoff
+from calm_jax.results import METRICS_FILE
+from hydra_plugins.calm_batched_launcher import markers, summary
+
 log = logging.getLogger(__name__)
 
 CALM_KEYS = ("world", "robot", "perception", "supervisor", "sim", "seed")
 """Top-level keys every calm_jax job config has (calm_jax.config.Config)."""
-
-MARKER_FILE = "complete.json"
-"""Written in a job's folder after the job COMPLETED: sha256 of its job key and of its files."""
-METRICS_FILE = "metrics.json"  # = calm_jax.results.METRICS_FILE (not imported: jax-free scan)
-OUTPUT_FILES = (METRICS_FILE, "records.npz")
-"""Job outputs the marker vouches for (those present when the job completed)."""
 
 
 @dataclass
@@ -114,35 +102,10 @@ class _Job:
     overrides: str  # the job's overrides, hydra.* filtered out
     sweep_config: DictConfig
     task_config: DictConfig | None = None  # resolved task config (calm_jax jobs only)
+    out_dir: Path | None = None  # the job's folder (absolute; calm_jax jobs only)
     key: str | None = None  # calm_jax.sweep.job_key of task_config
     result: Any = None  # calm_jax.sweep.JobResult
-    out_dir: Path | None = None  # the job's folder (absolute)
     stored: dict | None = None  # metrics of a previous run that completed this job (skipped)
-
-
-def _sha256(data: bytes | str) -> str:
-    return hashlib.sha256(data.encode() if isinstance(data, str) else data).hexdigest()
-
-
-def _stored_metrics(out_dir: Path, key: str, record: bool) -> dict | None:
-    """The metrics a previous run wrote in out_dir for the job with this key, if that run
-    completed it (marker matches the key and every file its recorded hash); else None."""
-    try:
-        marker = json.loads((out_dir / MARKER_FILE).read_text())
-        if marker.get("job_key_sha256") != _sha256(key):
-            return None
-        files = marker["files"]
-        if METRICS_FILE not in files or (record and "records.npz" not in files):
-            return None
-        data = {}
-        for name, digest in files.items():
-            data[name] = (out_dir / name).read_bytes()
-            if _sha256(data[name]) != digest:
-                return None
-        metrics = json.loads(data[METRICS_FILE])
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
-        return None
-    return metrics if isinstance(metrics, dict) else None
 
 
 def _stored_task(metrics: dict, idx: int, out_dir: Path) -> TaskFunction:
@@ -204,11 +167,11 @@ class BatchedLauncher(Launcher):
         return Path(os.path.abspath(out))
 
     @staticmethod
-    def _resolved_task_config(sweep_config: DictConfig) -> DictConfig | None:
+    def _resolved_task_config(sweep_config: DictConfig) -> tuple[DictConfig, Path] | None:
         """The job's task config (what run_job hands the task function: the config without
         ``hydra``), with interpolations resolved under the job's own HydraConfig (runtime
-        output_dir set as run_job sets it), so it maps to the same calm_jax job key. None if
-        it is not a calm_jax config or cannot be resolved here."""
+        output_dir set as run_job sets it), so it maps to the same calm_jax job key, and the
+        job's folder. None if it is not a calm_jax config or cannot be resolved here."""
         task = copy.deepcopy(sweep_config)
         with read_write(task), open_dict(task):
             del task["hydra"]
@@ -222,7 +185,7 @@ class BatchedLauncher(Launcher):
             with read_write(cfg.hydra.runtime), open_dict(cfg.hydra.runtime):
                 cfg.hydra.runtime.output_dir = str(out)
             hc.set_config(cfg)
-            return OmegaConf.create(OmegaConf.to_container(task, resolve=True))
+            return OmegaConf.create(OmegaConf.to_container(task, resolve=True)), out
         except Exception as e:  # unresolvable here: the task function runs it on its own
             log.warning(f"job {sweep_config.hydra.job.num}: not batched ({e})")
             return None
@@ -246,12 +209,9 @@ class BatchedLauncher(Launcher):
         log.info(f"Launching {len(job_overrides)} jobs locally, batched")
         jobs = self._compose(job_overrides, initial_job_idx)
         for job in jobs:
-            job.task_config = self._resolved_task_config(job.sweep_config)
-            if job.task_config is not None:
-                try:
-                    job.out_dir = self._output_dir(job.sweep_config)
-                except Exception:  # unresolvable here: never skipped, never marked
-                    job.out_dir = None
+            resolved = self._resolved_task_config(job.sweep_config)
+            if resolved is not None:
+                job.task_config, job.out_dir = resolved
         calm = [j for j in jobs if j.task_config is not None]
 
         sweep = None
@@ -264,21 +224,21 @@ class BatchedLauncher(Launcher):
             for job in calm:
                 try:
                     job.key = sweep.job_key(job.task_config)
-                except Exception:  # its task function re-raises the problem
-                    job.key = None
+                except Exception as e:  # its task function raises it again: its job FAILS
+                    log.warning(f"job {job.idx}: not batched ({e})")
             if not self.rerun:
                 n_skipped = self._find_complete(calm)
                 if n_skipped:
                     log.info(f"{n_skipped} of {len(jobs)} jobs already complete, skipped "
                              "(hydra.launcher.rerun=true recomputes them)")
-            todo = [j for j in calm if j.stored is None]
+            todo = [j for j in calm if j.stored is None and j.key is not None]
             if todo:
                 self._precompute(sweep, todo)
 
         runs: list[JobReturn] = []
         try:
             for job in jobs:
-                runs.append(self._run_one(sweep, job))
+                runs.append(self._run_one(job))
                 configure_log(self.config.hydra.hydra_logging, self.config.hydra.verbose)
         except KeyboardInterrupt:
             log.warning(f"Interrupted after {len(runs)} of {len(jobs)} jobs; every job folder "
@@ -289,14 +249,14 @@ class BatchedLauncher(Launcher):
         if calm:
             compiles = sweep.compile_count() - compiles_before
             wall = time.perf_counter() - t_start
-            summary = self._write_summary(sweep, sweep_dir, jobs, runs)
+            summary_path = self._write_summary(sweep_dir, jobs, runs)
             n_failed = sum(r.status == JobStatus.FAILED for r in runs)
             log.info(
                 f"Batched sweep: {len(jobs)} jobs ({len(calm)} calm_jax, {n_failed} failed"
                 + (f", {n_skipped} already complete" if n_skipped else "") + "), "
                 f"{compiles} compilation{'s' if compiles != 1 else ''} of the batched rollout, "
                 f"wall time {wall:.1f} s"
-                + (f", summary {summary}" if summary else "")
+                + (f", summary {summary_path}" if summary_path else "")
             )
         return runs
 
@@ -304,66 +264,48 @@ class BatchedLauncher(Launcher):
         """Set ``stored`` of every job a previous run completed; -> how many."""
         n = 0
         for job in calm:
-            if job.key is None or job.out_dir is None:
+            if job.key is None:
                 continue
             record = bool(OmegaConf.select(job.task_config, "sim.record", default=False))
-            job.stored = _stored_metrics(job.out_dir, job.key, record)
+            job.stored = markers.stored_metrics(job.out_dir, job.key, record)
             n += job.stored is not None
         return n
 
-    def _run_one(self, sweep, job: _Job) -> JobReturn:
+    def _run_one(self, job: _Job) -> JobReturn:
         """Run one job through Hydra's run_job: a skipped job returns its stored metrics; any
-        other calm_jax job loses its old marker first and gets a new one once COMPLETED."""
-        task_function = self.task_function
+        other calm_jax job loses its old marker first, runs with its precomputed result on
+        offer (per job, so identical jobs, e.g. every one-at-a-time axis at its default value,
+        each find theirs) and gets a new marker once COMPLETED."""
         if job.stored is not None:
-            task_function = _stored_task(job.stored, job.idx, job.out_dir)
-        elif job.key is not None and job.out_dir is not None:
-            self._unmark(job.out_dir)
-            if job.result is not None:
-                # offered per job just before it runs, so identical jobs (e.g. every
-                # one-at-a-time axis at its default value) each find their result
-                sweep.offer(job.key, job.result)
-        ret = run_job(
+            return self._run_job(job, _stored_task(job.stored, job.idx, job.out_dir))
+        if job.key is None:  # not a calm_jax job, or no key: its task function runs it alone
+            return self._run_job(job, self.task_function)
+        markers.unmark(job.out_dir)
+        if job.result is None:
+            ret = self._run_job(job, self.task_function)
+        else:
+            with handoff.offering(job.key, job.result) as offer:
+                ret = self._run_job(job, self.task_function)
+            if not offer.taken and ret.status == JobStatus.COMPLETED:
+                log.warning(f"job {job.idx}: its precomputed result was not used (the task "
+                            "config differs from the one batched); it ran on its own")
+        if ret.status == JobStatus.COMPLETED:
+            markers.mark_complete(job.out_dir, job.key, job.idx, job.overrides)
+        return ret
+
+    def _run_job(self, job: _Job, task_function: TaskFunction) -> JobReturn:
+        return run_job(
             hydra_context=self.hydra_context,
             task_function=task_function,
             config=job.sweep_config,
             job_dir_key="hydra.sweep.dir",
             job_subdir_key="hydra.sweep.subdir",
         )
-        if job.stored is None and job.key is not None:
-            left = sweep.withdraw(job.key)
-            if left is not None and ret.status == JobStatus.COMPLETED:
-                log.warning(f"job {job.idx}: its precomputed result was not used (the task "
-                            "config differs from the one batched); it ran on its own")
-            if ret.status == JobStatus.COMPLETED and job.out_dir is not None:
-                self._mark_complete(job)
-        return ret
-
-    @staticmethod
-    def _unmark(out_dir: Path) -> None:
-        """Before a job (re)runs: drop its marker, so a run interrupted while it replaces the
-        files never looks complete, and temporary files a killed writer left behind."""
-        (out_dir / MARKER_FILE).unlink(missing_ok=True)
-        for name in (*OUTPUT_FILES, MARKER_FILE):
-            for tmp in out_dir.glob(f".{name}.*.tmp"):  # calm_jax.results.write_atomic's
-                tmp.unlink(missing_ok=True)
-
-    @staticmethod
-    def _mark_complete(job: _Job) -> None:
-        """Write the job's marker (atomically), after its files: sha256 of its key and files."""
-        from calm_jax import results
-
-        files = {name: _sha256((job.out_dir / name).read_bytes())
-                 for name in OUTPUT_FILES if (job.out_dir / name).is_file()}
-        if METRICS_FILE not in files:  # not a calm_jax.cli task function: nothing to resume
-            return
-        marker = {"job_key_sha256": _sha256(job.key), "files": files,
-                  "job": job.idx, "overrides": job.overrides}
-        results.write_atomic(job.out_dir / MARKER_FILE,
-                             (json.dumps(marker, indent=2) + "\n").encode())
 
     def _precompute(self, sweep, calm: list[_Job]) -> None:
-        progress = sweep.default_progress if self.progress else None
+        from calm_jax import runtime
+
+        progress = runtime.default_progress if self.progress else None
         try:
             results = sweep.run_configs([j.task_config for j in calm], progress=progress)
         except Exception:  # a library failure: let every task function run its own job
@@ -372,51 +314,13 @@ class BatchedLauncher(Launcher):
         for job, res in zip(calm, results, strict=True):
             job.result = res
 
-    # -- summary --------------------------------------------------------------------------
-
-    def _write_summary(self, sweep, sweep_dir: Path, jobs: list[_Job],
-                       runs: Sequence[JobReturn]) -> Path | None:
+    def _write_summary(self, sweep_dir: Path, jobs: list[_Job], runs: Sequence[JobReturn]
+                       ) -> Path | None:
+        """summary.csv with the rows of every batch launched so far; -> its path (or None)."""
         if not self.summary_file:
             return None
-        from calm_jax import config as C
-        from calm_jax import results
-
-        ident_keys = list(sweep.identifying_fields(C.Config()))
-        columns = ["job", "overrides", "status", *ident_keys, "seeds",
-                   *sweep.METRIC_KEYS, "certificate", "error"]
         for job, ret in zip(jobs, runs, strict=True):
-            if job.task_config is None:
-                continue
-            row: dict[str, Any] = {"job": job.idx, "overrides": job.overrides,
-                                   "status": ret.status.name}
-            try:
-                cfg = C.to_config(job.task_config)
-                row.update(sweep.identifying_fields(cfg))
-                row["seeds"] = cfg.seeds
-            except Exception:
-                pass
-            metrics = None
-            if ret.status == JobStatus.COMPLETED and isinstance(ret.return_value, dict):
-                metrics = ret.return_value
-            elif job.result is not None and job.result.error is None:
-                metrics = job.result.metrics
-            if metrics is not None:
-                row.update({k: metrics[k] for k in ident_keys if k in metrics})
-                if "summary" in metrics:  # seeds > 1: the means over seeds (certified: the
-                    # certified fraction), and every precondition that failed in some seed
-                    row.update({k: metrics["summary"][k]["mean"] for k in sweep.METRIC_KEYS})
-                    failed = {n for r in metrics["seeds"] for n in r.get("certificate", [])}
-                    row["certificate"] = "|".join(sorted(failed))
-                else:
-                    row.update({k: metrics.get(k) for k in sweep.METRIC_KEYS})
-                    row["certificate"] = "|".join(metrics.get("certificate", []))
-            if ret.status == JobStatus.FAILED:
-                row["error"] = str(ret._return_value)
-            self._rows[job.idx] = row
-        buf = io.StringIO()
-        writer = csv.DictWriter(buf, fieldnames=columns, extrasaction="ignore",
-                                lineterminator="\n")
-        writer.writeheader()
-        for idx in sorted(self._rows):
-            writer.writerow({k: "" if v is None else v for k, v in self._rows[idx].items()})
-        return results.write_atomic(sweep_dir / self.summary_file, buf.getvalue().encode())
+            if job.task_config is not None:
+                self._rows[job.idx] = summary.job_row(job.idx, job.overrides, job.task_config,
+                                                      ret, job.result)
+        return summary.write_summary(sweep_dir / self.summary_file, self._rows)

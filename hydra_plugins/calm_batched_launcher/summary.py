@@ -1,0 +1,84 @@
+"""``summary.csv`` of a batched sweep: one row per calm_jax job (number, overrides, status, its
+identifying fields, its metrics or, seeds > 1, their means over seeds, the failed
+preconditions, the error of a FAILED job), written atomically. calm_jax is imported only when a
+row is built (Hydra's plugin scan runs this module)."""
+
+import contextlib
+import csv
+import io
+from pathlib import Path
+from typing import Any
+
+from hydra.core.utils import JobReturn, JobStatus
+from omegaconf import DictConfig
+
+from calm_jax.results import write_atomic
+
+
+def columns() -> list[str]:
+    """The summary's columns, in order."""
+    from calm_jax import config as C
+    from calm_jax.job_metrics import METRIC_KEYS, identifying_fields
+
+    return ["job", "overrides", "status", *identifying_fields(C.Config()), "seeds",
+            *METRIC_KEYS, "certificate", "error"]
+
+
+def job_error(ret: JobReturn) -> Exception | None:
+    """The exception a FAILED job raised (None otherwise), via the public
+    ``JobReturn.return_value``, which re-raises it (its "Error executing job" line on stderr is
+    held back: the sweeper prints it once when it checks the job)."""
+    if ret.status != JobStatus.FAILED:
+        return None
+    try:
+        with contextlib.redirect_stderr(io.StringIO()):
+            ret.return_value  # noqa: B018 (re-raises the job's exception)
+    except Exception as e:
+        return e
+    return None
+
+
+def job_row(idx: int, overrides: str, task_config: DictConfig, ret: JobReturn,
+            result: Any = None) -> dict[str, Any]:
+    """A calm_jax job's row: metrics from its return value (COMPLETED) or else from its
+    precomputed ``result`` (a calm_jax.sweep.JobResult, if any and not an error)."""
+    from calm_jax import config as C
+    from calm_jax.job_metrics import METRIC_KEYS, identifying_fields
+
+    ident_keys = list(identifying_fields(C.Config()))
+    row: dict[str, Any] = {"job": idx, "overrides": overrides, "status": ret.status.name}
+    try:
+        cfg = C.to_config(task_config)
+        row.update(identifying_fields(cfg))
+        row["seeds"] = cfg.seeds
+    except Exception:  # its task function raises this too: the row's error column says why
+        pass
+    metrics = None
+    if ret.status == JobStatus.COMPLETED and isinstance(ret.return_value, dict):
+        metrics = ret.return_value
+    elif result is not None and result.error is None:
+        metrics = result.metrics
+    if metrics is not None:
+        row.update({k: metrics[k] for k in ident_keys if k in metrics})
+        if "summary" in metrics:  # seeds > 1: the means over seeds (certified: the certified
+            # fraction), and every precondition that failed in some seed
+            row.update({k: metrics["summary"][k]["mean"] for k in METRIC_KEYS})
+            failed = {n for r in metrics["seeds"] for n in r.get("certificate", [])}
+            row["certificate"] = "|".join(sorted(failed))
+        else:
+            row.update({k: metrics.get(k) for k in METRIC_KEYS})
+            row["certificate"] = "|".join(metrics.get("certificate", []))
+    if ret.status == JobStatus.FAILED:
+        row["error"] = str(job_error(ret))
+    return row
+
+
+def write_summary(path: Path, rows: dict[int, dict]) -> Path:
+    """Write the rows (by job number, ascending; None as empty) as CSV at path, atomically."""
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=columns(), extrasaction="ignore",
+                            lineterminator="\n")
+    writer.writeheader()
+    for idx in sorted(rows):
+        writer.writerow({k: "" if v is None else v for k, v in rows[idx].items()})
+    return write_atomic(path, buf.getvalue().encode())
