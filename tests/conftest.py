@@ -1,6 +1,10 @@
 """Test configuration: float64, JAX footguns as errors, headless matplotlib, shared fixtures."""
 
 import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
@@ -23,3 +27,47 @@ def gap_tables(gap):
     from calm_jax.lipschitz import build_tables
 
     return build_tables(jax.random.key(0), gap, cell=0.5, n_pairs=32, n_global_pairs=4000)
+
+
+CLI = shutil.which("calm-jax") or str(Path(sys.executable).parent / "calm-jax")
+"""The installed console script (the real-install tests start it as a user would)."""
+REFERENCE_SWEEP = ["robot=r0,r1,r2", "seed=0,1", "sim.horizon=1.0"]
+"""The 6-job multirun that tests/test_hydra.py and tests/test_resume.py both check."""
+
+
+@pytest.fixture(scope="session")
+def reference_sweep(tmp_path_factory):
+    """``calm-jax -m`` of :data:`REFERENCE_SWEEP` with the batched launcher, run once per
+    session: -> (its sweep folder, the CompletedProcess). Tests must not modify the folder
+    (copy it first)."""
+    d = tmp_path_factory.mktemp("reference") / "sweep"
+    p = subprocess.run([CLI, "-m", *REFERENCE_SWEEP, f"hydra.sweep.dir={d}"], cwd=d.parent,
+                       text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, timeout=300)
+    return d, p
+
+
+@pytest.fixture
+def run_app(monkeypatch):
+    """Run the ``calm-jax`` Hydra app in this process (no JAX start-up or compile of a new
+    process) with the given overrides: -> its exit code (0 when it returned). Hydra's global
+    state is restored afterwards."""
+    import copy
+
+    from hydra.core.singleton import Singleton
+
+    from calm_jax import cli
+    from calm_jax import config as C
+
+    state = copy.deepcopy(Singleton.get_state())
+
+    def run(*overrides: str) -> int:
+        monkeypatch.setattr(sys, "argv", ["calm-jax", *overrides])
+        C.register_configs()
+        try:
+            cli._app()
+        except SystemExit as e:
+            return int(e.code or 0)
+        return 0
+
+    yield run
+    Singleton.set_state(state)

@@ -22,7 +22,11 @@ from hypothesis import strategies as st
 
 from calm_jax import config as C
 from calm_jax import sweep
-from calm_jax.rollout import STATUS_NONFINITE, batch_rollout
+from calm_jax.job_metrics import run_metrics
+from calm_jax.rollout import batch_rollout
+from calm_jax.sharding import stack_params
+from calm_jax.status import NONFINITE as STATUS_NONFINITE
+from calm_jax.validate import validate
 from calm_jax.world import geometry_problems, make_world
 
 SECTIONS = ("world", "robot", "perception", "supervisor", "sim")
@@ -91,7 +95,7 @@ def check_validate(changes: dict) -> str:
     """validate(defaults with changes) returns or raises a clean ConfigError; -> outcome."""
     cfg = C.replace(C.Config(), **changes)
     try:
-        C.validate(cfg)
+        validate(cfg)
     except C.ConfigError as e:
         assert e.problems, "a ConfigError without problems"
         for q in e.problems:
@@ -173,7 +177,7 @@ def test_fuzz_in_range_values(changes):
 ])
 def test_hostile_values_found_by_fuzzing(changes, field):
     with pytest.raises(C.ConfigError) as e:
-        C.validate(C.replace(C.Config(), **changes))
+        validate(C.replace(C.Config(), **changes))
     assert any(q.startswith(f"{field} = ") for q in e.value.problems), e.value.problems
 
 
@@ -237,20 +241,31 @@ def test_coincident_and_overlapping_obstacles(obstacles, n_copies):
 CLI = shutil.which("calm-jax") or str(Path(sys.executable).parent / "calm-jax")
 
 
+def _one_error_line(err: str, needle: str) -> None:
+    assert "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if ln.startswith("calm-jax: config error: ")]
+    assert len(lines) == 1 and needle in lines[0], err
+
+
+def test_console_script_bad_value_exits_2_with_one_line(tmp_path):
+    """The installed ``calm-jax`` itself: exit 2, one line, no traceback, nothing written."""
+    p = subprocess.run([CLI, "sim.horizon=nan", "seed=0", f"hydra.run.dir={tmp_path}"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr
+    _one_error_line(p.stderr + p.stdout, "sim.horizon = nan")
+    assert not (tmp_path / "metrics.json").exists()
+
+
 @pytest.mark.parametrize("arg, needle", [
-    ("sim.horizon=nan", "sim.horizon = nan"),
     ("perception.sigma_max=inf", "perception.sigma_max = inf"),
     ("world.cell=20", "world.cell = 20.0"),
     ("seeds=100000000", "seeds = 100000000"),
 ])
-def test_cli_bad_values_exit_2_with_one_line(tmp_path, arg, needle):
-    p = subprocess.run([CLI, arg, "sim.horizon=1.0" if "horizon" not in arg else "seed=0",
-                        f"hydra.run.dir={tmp_path}"], capture_output=True, text=True,
-                       timeout=120)
-    assert p.returncode == 2, p.stderr
-    assert "Traceback" not in p.stderr + p.stdout
-    lines = [ln for ln in p.stderr.splitlines() if ln.startswith("calm-jax: config error: ")]
-    assert len(lines) == 1 and needle in lines[0], p.stderr
+def test_cli_bad_values_exit_2_with_one_line(run_app, capsys, tmp_path, arg, needle):
+    """The same through the app in-process (what a subprocess would add is covered above)."""
+    assert run_app(arg, "sim.horizon=1.0", f"hydra.run.dir={tmp_path}") == 2
+    out = capsys.readouterr()
+    _one_error_line(out.err + out.out, needle)
     assert not (tmp_path / "metrics.json").exists()
 
 
@@ -260,9 +275,9 @@ def test_cli_bad_values_exit_2_with_one_line(tmp_path, arg, needle):
 @pytest.fixture(scope="module")
 def batch():
     """Three runs of one job (seeds 0-2, 10 steps), their rollout and unpoisoned metrics."""
-    cfg = C.validate(C.replace(C.Config(), **{"sim.horizon": 0.2, "seeds": 3}))
-    g = sweep.build_group([(0, cfg)])
-    params = sweep.stack_params(g.params)
+    g = sweep.build_group(sweep.validated_jobs([C.replace(C.Config(), **{"sim.horizon": 0.2,
+                                                                          "seeds": 3})]))
+    params = stack_params(g.params)
     fn = batch_rollout(g.static)
     m, _ = fn(g.worlds, g.tables, params)
     return g, params, fn, jax.device_get(m)
@@ -295,5 +310,5 @@ def test_poisoned_run_is_flagged_nonfinite(batch, leaf, value):
     m = jax.device_get(m)
     status = np.asarray(m["status"])
     assert status[1] & STATUS_NONFINITE
-    assert "nonfinite" in sweep.run_metrics(m, 1)["status"]
+    assert "nonfinite" in run_metrics(m, 1)["status"]
     assert not status[0] & STATUS_NONFINITE and not status[2] & STATUS_NONFINITE

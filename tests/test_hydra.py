@@ -29,14 +29,15 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 from calm_jax import config as C
-from calm_jax import sweep
+from calm_jax.job_metrics import METRIC_KEYS
+from calm_jax.validate import validate
 
 REPO = Path(__file__).resolve().parent.parent
 CONF = str(REPO / "conf")
 CLI = shutil.which("calm-jax") or str(Path(sys.executable).parent / "calm-jax")
 FAST = ["sim.horizon=1.0"]
 SWEEP = ["robot=r0,r1,r2", "seed=0,1"]
-METRICS_KEYS = set(sweep.METRIC_KEYS) | {"world", "robot", "seed"}
+METRICS_KEYS = set(METRIC_KEYS) | {"world", "robot", "seed"}
 TIMEOUT = 300
 
 
@@ -71,7 +72,7 @@ def test_compose_default():
     assert cfg.experiment is None
     assert cfg.hydra.launcher._target_.endswith("BatchedLauncher")
     assert cfg.hydra.sweeper._target_.endswith("CalmSweeper")
-    C.validate(C.to_config(_compose()))
+    validate(C.to_config(_compose()))
 
 
 @pytest.mark.parametrize(
@@ -149,7 +150,7 @@ def test_e2_design_has_32_jobs_and_one_invalid():
         c = _compose(["+experiment=e2", *job])
         assert c.robot.name == "r2" and c.seed == 0 and c.experiment == "e2"
         try:
-            C.validate(C.to_config(c))
+            validate(C.to_config(c))
         except C.ConfigError as e:
             errors[job[0]] = str(e)
     # eta_rel = 0.05 is not < the default eta_up = 0.05; every other design point validates
@@ -161,22 +162,19 @@ def test_e2_design_has_32_jobs_and_one_invalid():
 
 
 @pytest.fixture(scope="module")
-def sweeps(tmp_path_factory):
-    """Three multiruns of calm-jax, one after the other, sharing a persistent XLA cache (the
-    table builders compile once): -> {name: (sweep dir, CompletedProcess)}."""
+def sweeps(tmp_path_factory, reference_sweep):
+    """The session's batched reference sweep and two more multiruns of calm-jax (the basic
+    launcher; a sweep with an invalid job): -> {name: (sweep dir, CompletedProcess)}."""
     root = tmp_path_factory.mktemp("sweeps")
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(root / "xla_cache"),
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     specs = {
-        "batched": SWEEP + FAST,
         "basic": SWEEP + FAST + ["hydra/launcher=basic"],
         "invalid": ["perception.sigma_min=0.02,0.5,0.02", "seeds=2"] + FAST,
     }
-    out = {}
+    out = {"batched": reference_sweep}
     for name, args in specs.items():
         d = root / name
         out[name] = (d, subprocess.run(
-            [CLI, "-m", *args, f"hydra.sweep.dir={d}"], cwd=root, env=env, text=True,
+            [CLI, "-m", *args, f"hydra.sweep.dir={d}"], cwd=root, text=True,
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, timeout=TIMEOUT))
     return out
 
@@ -202,7 +200,7 @@ def test_batched_multirun(sweeps):
     assert [r["job"] for r in rows] == [str(i) for i in range(6)]
     assert rows[5]["overrides"] == "robot=r2 seed=1 sim.horizon=1.0"
     assert all(r["status"] == "COMPLETED" for r in rows)
-    assert {"world", "robot", "seed", *sweep.METRIC_KEYS} <= set(rows[0])
+    assert {"world", "robot", "seed", *METRIC_KEYS} <= set(rows[0])
     assert float(rows[3]["min_true_h"]) == ms[3]["min_true_h"]
     assert "6 jobs (6 calm_jax, 0 failed), 1 compilation of the batched rollout" in p.stdout
     assert "was not used" not in p.stdout
@@ -232,6 +230,31 @@ def test_invalid_job_fails_alone(sweeps):
     assert float(rows[0]["min_true_h"]) == m0["summary"]["min_true_h"]["mean"]
     assert "3 jobs (3 calm_jax, 1 failed), 1 compilation of" in p.stdout
     assert "was not used" not in p.stdout
+
+
+def test_summary_row_of_failed_job_has_its_error(capsys):
+    """A FAILED job's error comes from Hydra's public JobReturn.return_value (which re-raises
+    it); its "Error executing job" stderr line is not repeated (the sweeper prints it)."""
+    from hydra.core.utils import JobReturn, JobStatus
+
+    from hydra_plugins.calm_batched_launcher import summary
+
+    err = C.ConfigError(["perception.sigma_min = 0.5 > perception.sigma_max = 0.1"])
+    failed = JobReturn(overrides=["perception.sigma_min=0.5"], status=JobStatus.FAILED)
+    failed.return_value = err
+    assert summary.job_error(failed) is err
+    cfg = _compose(["perception.sigma_min=0.5"])
+    row = summary.job_row(1, "perception.sigma_min=0.5", cfg, failed)
+    assert row["status"] == "FAILED" and row["error"] == str(err)
+    assert row["robot"] == "r0" and row["seeds"] == 1 and "min_true_h" not in row
+    done = JobReturn(status=JobStatus.COMPLETED)
+    done.return_value = {"robot": "r1", "min_true_h": 0.5, "certificate": ["p1", "p2"]}
+    assert summary.job_error(done) is None
+    row = summary.job_row(0, "", cfg, done)
+    assert row["status"] == "COMPLETED" and "error" not in row
+    assert row["robot"] == "r1" and row["min_true_h"] == 0.5 and row["certified"] is None
+    assert row["certificate"] == "p1|p2"
+    assert "Error executing job" not in capsys.readouterr().err
 
 
 # -- Hydra's launcher contract suites (tasks that are not calm_jax apps) ---------------------
@@ -275,8 +298,8 @@ class TestBatchedLauncherIntegration(IntegrationTestSuite):
 
 
 def test_plugins_discovered_after_install(tmp_path):
-    """From outside the repo, Hydra finds both plugins, and scanning imports neither jax nor
-    calm_jax (the plugin modules stay light)."""
+    """From outside the repo, Hydra finds both plugins, and scanning imports no jax and, of
+    calm_jax, only its jax-free hand-off and results modules (the plugin modules stay light)."""
     code = (
         "import sys\n"
         "from hydra.core.plugins import Plugins\n"
@@ -284,7 +307,10 @@ def test_plugins_discovered_after_install(tmp_path):
         "from hydra.plugins.sweeper import Sweeper\n"
         "p = Plugins.instance()\n"
         "print([c.__name__ for c in p.discover(Launcher) + p.discover(Sweeper)])\n"
-        "print('heavy:', [m for m in ('jax', 'calm_jax') if m in sys.modules])\n"
+        "light = {'calm_jax', 'calm_jax.handoff', 'calm_jax.results'}\n"
+        "top = {m: m.split('.')[0] for m in sys.modules}\n"
+        "print('heavy:', sorted(m for m, t in top.items() if t in ('jax', 'jaxlib')\n"
+        "                       or (t == 'calm_jax' and m not in light)))\n"
     )
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, text=True,

@@ -7,7 +7,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from calm_jax.barrier import circle_barrier, lie_derivatives
-from calm_jax.lipschitz import active_window, envelope, stack_tables, window_size
+from calm_jax.dynamics import SINGLE_INTEGRATOR
+from calm_jax.lipschitz import active_window, envelope, window_size
+from calm_jax.tree import stack
 
 
 def test_global_constants_match_the_analytic_values(gap, gap_tables):
@@ -23,7 +25,7 @@ def test_global_constants_match_the_analytic_values(gap, gap_tables):
        b2=st.floats(1.0, 100.0), eps=st.floats(0.0, 0.6))
 def test_envelope_is_monotone_in_beta(gap_tables, x, y, b1, b2, eps):
     """eq. (15): beta1 <= beta2 => L~(beta1) <= L~(beta2), elementwise."""
-    tabs = stack_tables([gap_tables])
+    tabs = stack([gap_tables])
     lo, hi = sorted((b1, b2))
     xh = jnp.asarray([x, y])
     w = window_size(0.5, 0.7)
@@ -32,15 +34,23 @@ def test_envelope_is_monotone_in_beta(gap_tables, x, y, b1, b2, eps):
     assert np.all(np.asarray(e_lo) <= np.asarray(e_hi) + 1e-12)
 
 
-def _dense_local_lipschitz(center, radius, pts):
-    """Largest ||Dm|| (m = L_g h, h) over sample points of the safe set (autodiff)."""
-    def dm(p):
-        jac = jax.jacfwd(lambda z: lie_derivatives(lambda q: circle_barrier(q, center, radius),
-                                                    z)[2])(p)
-        g = jax.grad(lambda q: circle_barrier(q, center, radius))(p)
-        return jnp.stack([jnp.linalg.norm(jac, 2), jnp.linalg.norm(g)])
+@jax.jit
+def _dense_local_lipschitz(centers, radii, pts):
+    """Largest ||Dm|| (m = L_g h, h) over the sample points of each obstacle's safe set
+    (autodiff; -inf where none is safe), and whether any is: -> (K, 2), (K,) (one compiled
+    call for every obstacle and example)."""
+    def one(c, r):
+        def dm(p):
+            jac = jax.jacfwd(lambda z: lie_derivatives(lambda q: circle_barrier(q, c, r),
+                                                        z, SINGLE_INTEGRATOR)[2])(p)
+            g = jax.grad(lambda q: circle_barrier(q, c, r))(p)
+            return jnp.stack([jnp.linalg.norm(jac, 2), jnp.linalg.norm(g)])
 
-    return jnp.max(jax.vmap(dm)(pts), axis=0)
+        safe = jax.vmap(lambda p: circle_barrier(p, c, r))(pts) >= 0
+        vals = jnp.where(safe[:, None], jax.vmap(dm)(pts), -jnp.inf)
+        return jnp.max(vals, axis=0), jnp.any(safe)
+
+    return jax.vmap(one)(centers, radii)
 
 
 @settings(max_examples=25, deadline=None)
@@ -49,20 +59,18 @@ def _dense_local_lipschitz(center, radius, pts):
 def test_beta_100_envelope_bounds_the_true_local_constant(gap, gap_tables, x, y, eps, seed):
     """Prop. 2 (certified tables): at beta = 100 the envelope upper-bounds the local Lipschitz
     constant of L_g h and h over B(x_hat, eps) and the reachable box (dense sampling)."""
-    tabs = stack_tables([gap_tables])
+    tabs = stack([gap_tables])
     xh = jnp.asarray([x, y])
     hw = eps + 0.04
     env, covered = envelope(tabs, 0, xh, hw, 100.0, window_size(0.5, 0.7))
     assert bool(covered)
     pts = xh[None] + jax.random.uniform(jax.random.key(seed), (400, 2), minval=-hw, maxval=hw)
-    for k in range(int(gap.obstacle_mask.sum())):
-        c, r = gap.centers[k], gap.radii[k]
-        safe = jax.vmap(lambda p: circle_barrier(p, c, r))(pts) >= 0  # noqa: B023
-        if not bool(safe.any()):
-            continue
-        true = _dense_local_lipschitz(c, r, pts[np.asarray(safe)])
-        assert float(env[k, 1]) >= float(true[0]) - 1e-9
-        assert float(env[k, 2]) >= float(true[1]) - 1e-9
+    true, any_safe = _dense_local_lipschitz(gap.centers, gap.radii, pts)
+    real = np.asarray(gap.obstacle_mask) & np.asarray(any_safe)
+    assert real.any()
+    env, true = np.asarray(env), np.asarray(true)
+    assert np.all(env[real, 1] >= true[real, 0] - 1e-9)
+    assert np.all(env[real, 2] >= true[real, 1] - 1e-9)
 
 
 @settings(max_examples=50, deadline=None)
@@ -84,7 +92,7 @@ def test_active_cells_cover_the_ball_and_reachable_set(gap_tables, x, y, hw):
 
 def test_low_percentiles_shrink_the_envelope(gap_tables):
     """The effect R2 relies on: percentiles below 100 give smaller constants near a gap."""
-    tabs = stack_tables([gap_tables])
+    tabs = stack([gap_tables])
     xh = jnp.asarray([23.6, 0.0])  # just before opening 6
     e40, _ = envelope(tabs, 0, xh, 0.3, 40.0, window_size(0.5, 0.7))
     e100, _ = envelope(tabs, 0, xh, 0.3, 100.0, window_size(0.5, 0.7))

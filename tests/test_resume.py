@@ -16,14 +16,15 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import REFERENCE_SWEEP
 
-from calm_jax import sweep
+from calm_jax.job_metrics import METRIC_KEYS
 
 CLI = shutil.which("calm-jax") or str(Path(sys.executable).parent / "calm-jax")
-ARGS = ["robot=r0,r1,r2", "seed=0,1", "sim.horizon=1.0"]
+ARGS = REFERENCE_SWEEP
 N_JOBS = 6
 MARKER = "complete.json"
-DESIGN_KEYS = set(sweep.METRIC_KEYS) | {"world", "robot", "seed"}
+DESIGN_KEYS = set(METRIC_KEYS) | {"world", "robot", "seed"}
 TIMEOUT = 300
 
 
@@ -47,10 +48,10 @@ def _summary(d: Path) -> list[dict]:
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory) -> tuple[Path, dict[int, dict]]:
-    """An uninterrupted sweep: -> (its folder, its metrics per job)."""
-    d = tmp_path_factory.mktemp("resume") / "reference"
-    p = _sweep(d)
+def reference(reference_sweep) -> tuple[Path, dict[int, dict]]:
+    """The session's uninterrupted reference sweep (of ARGS): -> (its folder, its metrics per
+    job)."""
+    d, p = reference_sweep
     assert p.returncode == 0, p.stdout
     assert "already complete" not in p.stdout
     ms = _metrics(d)
