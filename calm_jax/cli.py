@@ -16,7 +16,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from calm_jax import config as C
-from calm_jax import handoff, results, runtime, study, sweep
+from calm_jax import handoff, job_metrics, results, runtime, study, sweep
 
 log = logging.getLogger("calm_jax")
 
@@ -41,9 +41,11 @@ def run_job(cfg: DictConfig) -> dict:
         brief = {k: m["summary"][k]["mean"] for k in keys}
     else:
         brief = {k: m.get(k) for k in keys} | {"certificate": m.get("certificate")}
+    if "objective" in m:
+        brief["objective"] = m["objective"]
     log.info("%s/%s seed %s: %s -> %s", m["world"], m["robot"], m["seed"], brief,
              out / results.METRICS_FILE)
-    return m
+    return job_metrics.returned_value(m)
 
 
 @hydra.main(version_base="1.3", config_path=C.CONF_DIR, config_name="config")

@@ -25,6 +25,9 @@ class ConfigError(ValueError):
         self.problems = list(problems)
         super().__init__("invalid configuration: " + "; ".join(self.problems))
 
+    def __reduce__(self):  # pickled (a cluster chunk's results) with its problems
+        return type(self), (self.problems,)
+
 
 TINY = 1e-9
 """The smallest positive value a positive real field accepts: smaller ones underflow to 0 in the
@@ -147,6 +150,13 @@ class SupervisorConf:
         "estimate", ("one_of", Ref("calm_jax.supervisor", "SOURCES")))
     progress_smoothing: float = checked(  # the filtered source's weight per step, in (0, 1]
         0.2, ("above", 0, 1), "must be finite and in (0, 1]")
+    speed_scale: float = checked(  # multiplies every level's v_max (a sweeper tunes it as one)
+        1.0, ("closed", TINY, 100), f"must be finite and in [{TINY:g}, 100]")
+
+
+def level_speeds(s: SupervisorConf) -> list[float]:
+    """The levels' speed caps v_max_i [m/s]: ``v_maxs`` times ``speed_scale``."""
+    return [v * s.speed_scale for v in s.v_maxs]
 
 
 @dataclass
@@ -162,6 +172,30 @@ class SimConf:
     goal_tolerance: float = checked(  # [m]
         0.25, ("closed", TINY, 1e3), f"must be finite and in [{TINY:g}, 1e3] m")
     record: bool = checked(False, ("bool",), "must be true or false")  # per-step records (figures)
+
+
+FAILURE_STATUSES = ("collided", "deadlocked", "timeout", "nonfinite", "infeasible_steps",
+                    "window_uncovered", "below_beta_100")
+"""Status names (calm_jax.status, and timeout) an objective may count as a failed run."""
+
+
+@dataclass
+class ObjectiveConf:
+    """What a job returns to a Hydra sweeper (Optuna, ...): empty ``metrics`` (the default)
+    returns the metrics dict as always; one name returns a float, several a list (a
+    multi-objective sweep). Per seed, a run whose status has a name in ``failed``, or whose
+    metric is null or not finite, counts as ``penalty``; the value is ``statistic`` over the
+    job's seeds (calm_jax.job_metrics.objective_value)."""
+
+    metrics: list[str] = checked(
+        factory=list, rule=("names_of", Ref("calm_jax.job_metrics", "OBJECTIVE_KEYS")))
+    statistic: str = checked(
+        "mean", ("one_of", Ref("calm_jax.job_metrics", "STATISTICS")))
+    penalty: float = checked(  # choose it worse than any real value (sign: the direction)
+        1.0e3, ("closed", -1e12, 1e12), "must be finite and in [-1e12, 1e12]")
+    failed: list[str] = checked(
+        factory=lambda: ["collided", "deadlocked", "timeout", "nonfinite"],
+        rule=("names_of", FAILURE_STATUSES))
 
 
 @dataclass
@@ -196,6 +230,7 @@ class Config:
         0, ("integer", 0, 2**31 - 1), "must be an integer in [0, 2^31 - seeds)")
     seeds: int = checked(  # a vectorised seed axis inside one job: seeds seed .. seed + seeds - 1
         1, ("integer", 1, 10**7), "must be an integer in [1, 10^7]")
+    objective: ObjectiveConf = field(default_factory=ObjectiveConf)
     experiment: Any = None  # set by experiment/ deltas (their name)
     study: StudyConf | None = None  # set by +study=seeds (calm_jax.study)
 

@@ -22,6 +22,10 @@ PROPORTIONS = ("reached_goal", "collided", "certified")
 """Boolean metrics: their seed summary is a rate with a Wilson interval."""
 EXTRA_KEYS = ("final_progress", "mean_margin")
 """Per-run diagnostics written beside the metric keys (and summarised over seeds)."""
+OBJECTIVE_KEYS = METRIC_KEYS + EXTRA_KEYS
+"""The metrics an objective (``objective.metrics``) may name."""
+STATISTICS = {"mean": np.mean, "median": np.median, "min": np.min, "max": np.max}
+"""Statistics of an objective over a job's seeds (``objective.statistic``)."""
 
 
 def to_python(v):
@@ -69,16 +73,44 @@ def seed_summary(rows: list[dict]) -> dict:
             out[k] = {"mean": float(ok.mean()), "ci95": wilson_interval(int(ok.sum()), len(ok)),
                       "n": len(ok)}
             continue
-        half = 1.96 * ok.std(ddof=1) / math.sqrt(len(ok)) if len(ok) > 1 else 0.0
+        with np.errstate(invalid="ignore"):  # inf values (c_eff with no opening passed)
+            half = 1.96 * ok.std(ddof=1) / math.sqrt(len(ok)) if len(ok) > 1 else 0.0
         out[k] = {"mean": float(ok.mean()), "ci95": [float(ok.mean() - half),
                                                      float(ok.mean() + half)], "n": len(ok)}
     return out
 
 
+def objective_value(obj: C.ObjectiveConf, rows: list[dict]) -> float | list[float]:
+    """The value a job returns to a sweeper (:class:`calm_jax.config.ObjectiveConf`): per
+    metric, ``obj.statistic`` over the seeds of the metric, where a run that failed (a status
+    in ``obj.failed``; a null or non-finite value) counts as ``obj.penalty``. -> a float for one
+    metric, a list for several."""
+    values = []
+    for name in obj.metrics:
+        per_seed = []
+        for r in rows:
+            v = r[name]
+            failed = (v is None or not math.isfinite(float(v))
+                      or any(s in obj.failed for s in r["status"]))
+            per_seed.append(float(obj.penalty) if failed else float(v))
+        values.append(float(STATISTICS[obj.statistic](per_seed)))
+    return values[0] if len(values) == 1 else values
+
+
 def job_metrics(cfg: C.Config, rows: list[dict]) -> dict:
     """A job's metrics.json content from its per-seed rows: the identifying fields and the one
-    row (seeds = 1), or every row and their summary (seeds > 1)."""
+    row (seeds = 1), or every row and their summary (seeds > 1); with an objective set, also
+    its value under ``objective``."""
     ident = identifying_fields(cfg)
     if cfg.seeds == 1:
-        return {**ident, **rows[0]}
-    return {**ident, "seeds": rows, "n_seeds": len(rows), "summary": seed_summary(rows)}
+        out = {**ident, **rows[0]}
+    else:
+        out = {**ident, "seeds": rows, "n_seeds": len(rows), "summary": seed_summary(rows)}
+    if cfg.objective.metrics:
+        out["objective"] = objective_value(cfg.objective, rows)
+    return out
+
+
+def returned_value(metrics: dict):
+    """What a job returns to Hydra: its objective when one is set, else its metrics."""
+    return metrics["objective"] if "objective" in metrics else metrics

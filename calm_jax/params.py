@@ -86,7 +86,7 @@ def half_width(cfg: C.Config) -> float:
     """Largest half-width of the active-cell box (eq. 12): eps_max * eps_scale + 2 dt v_max."""
     pe = cfg.perception
     return (pe.confidence * pe.sigma_max * cfg.robot.eps_scale
-            + 2 * cfg.sim.dt * max(cfg.supervisor.v_maxs))
+            + 2 * cfg.sim.dt * max(C.level_speeds(cfg.supervisor)))
 
 
 def window_for(cfgs: list[C.Config], cell: float) -> int:
@@ -111,7 +111,7 @@ def run_params(cfg: C.Config, seed: int, world_index: int) -> RunParams:
         perception=Perception(f32(pe.sigma_min), f32(pe.sigma_max), f32(pe.s_max),
                               f32(pe.confidence), f32(pe.noise_trunc)),
         supervisor=SupervisorParams(
-            betas=f32(s.betas), v_maxs=f32(s.v_maxs), window=i32(s.T), hold=i32(s.T_hold),
+            betas=f32(s.betas), v_maxs=f32(C.level_speeds(s)), window=i32(s.T), hold=i32(s.T_hold),
             eta_rel=f32(s.eta_rel), eta_up=f32(s.eta_up), h_rel=f32(s.h_rel), h_up=f32(s.h_up),
             source=i32(SOURCES.index(s.progress_source)), reading=i32(READINGS.index(s.progress)),
             smoothing=f32(s.progress_smoothing)),

@@ -33,6 +33,30 @@ from calm_jax.world import World, pad_world
 
 MAX_CHUNK = 4096
 """Runs per compiled call; larger groups run in chunks of this size (padded, no recompile)."""
+REUSE_FACTOR = 8
+"""A batch is padded up to a size already compiled for its signature when that is at most this
+many times its own padded size (a sweeper's last, smaller batch of trials: no recompile)."""
+_COMPILED: dict[Static, set[int]] = {}
+
+
+def compiled_static(static: Static, max_window: int) -> Static:
+    """``static``, or one this process already compiled that differs only by a larger window
+    (at most ``max_window``, the grid): a wider window holds more cells, masked out, so results
+    are the same and a sweeper's next batch needs no new compilation; -> the smallest such."""
+    same = [s for s in _COMPILED if static.window <= s.window <= max_window
+            and dataclasses.replace(s, window=static.window) == static]
+    return min(same, key=lambda s: s.window) if same else static
+
+
+def chunk_size(static: Static, n: int) -> int:
+    """Runs per compiled call for n runs: n padded to a power of two (so sweeps of similar size
+    share a compilation) or to a size this process already compiled for ``static`` (at most
+    REUSE_FACTOR times larger), at most MAX_CHUNK."""
+    own = min(1 << (n - 1).bit_length(), MAX_CHUNK)
+    done = [c for c in _COMPILED.get(static, ()) if own <= c <= REUSE_FACTOR * own]
+    chunk = min(done) if done else own
+    _COMPILED.setdefault(static, set()).add(chunk)
+    return chunk
 
 
 @dataclasses.dataclass
@@ -173,12 +197,12 @@ def run_configs(cfgs: list[Any], *, progress: Callable[[str], None] | None = Non
 def _run_group(jobs: list[Job], results: list[JobResult], say, name: str) -> None:
     t0 = time.perf_counter()
     g = build_group(jobs)
+    g.static = compiled_static(g.static, min(g.tables.slopes.shape[1:3]))
     say(f"{name}: {g.tables.slopes.shape[0]} world(s) and Lipschitz tables ready in "
         f"{time.perf_counter() - t0:.1f} s")
     fn = batch_rollout(g.static)
     n = len(g.params)
-    # batch sizes are padded to a power of two, so sweeps of similar size share a compilation
-    chunk = min(1 << (n - 1).bit_length(), MAX_CHUNK)
+    chunk = chunk_size(g.static, n)
     metrics, records = [], []
     for lo in range(0, n, chunk):
         part = g.params[lo:lo + chunk]

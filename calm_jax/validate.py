@@ -19,7 +19,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from calm_jax.config import TINY, Config, ConfigError, Ref
+from calm_jax.config import TINY, Config, ConfigError, Ref, level_speeds
 from calm_jax.lipschitz import grid_shape, window_size
 from calm_jax.params import half_width
 from calm_jax.world import World, build_world, geometry_problems
@@ -81,6 +81,8 @@ CHECKS = {  # the rules of calm_jax.config.checked: name -> predicate(value, *bo
     "numbers": _numbers,
     "point": _point,
     "one_of": _safe(lambda v, names: isinstance(v, str) and v in names),
+    "names_of": _safe(lambda v, names: isinstance(v, (list, tuple)) and not isinstance(v, str)
+                      and all(isinstance(x, str) and x in names for x in v)),
 }
 
 
@@ -107,9 +109,10 @@ def _field_rule(path: str, rule: tuple, why: str) -> FieldRule:
         raise TypeError(f"{path}: unknown rule {rule!r} (one of {sorted(CHECKS)} or 'cross')")
     refs = {b.name: _resolve(b) for b in bounds if isinstance(b, Ref)}
     args = tuple(refs[b.name] if isinstance(b, Ref) else b for b in bounds)
-    if check == "one_of" and not why:
+    if check in ("one_of", "names_of") and not why:
         (names,) = args
-        why = f"one of {sorted(names) if isinstance(names, Mapping) else list(names)}"
+        names = sorted(names) if isinstance(names, Mapping) else list(names)
+        why = f"one of {names}" if check == "one_of" else f"a list of names from {names}"
     return FieldRule(path, check, args, why.format_map(refs) if refs else why)
 
 
@@ -196,6 +199,9 @@ def _level_problems(cfg: Config, p: list[str]) -> None:
            f"each finite and in [{TINY:g}, 100] m/s")
     _check(p, all(a <= b for a, b in itertools.pairwise(vs)), "supervisor.v_maxs", vs,
            "must be non-decreasing")
+    if _passes(cfg, "supervisor.speed_scale") and all(_real(v) for v in vs):
+        _check(p, lambda: max(level_speeds(s)) <= 100, "supervisor.speed_scale", s.speed_scale,
+               f"scales max(supervisor.v_maxs) = {max(vs)!r} above 100 m/s")
 
 
 def _step_problems(cfg: Config, p: list[str]) -> None:

@@ -5,12 +5,16 @@ defaults:
   - world: gap
   - robot: r0
   - dynamics: single_integrator
+  - objective: none
   - perception: default
   - supervisor: default
   - sim: default
   - _self_
+  - hparams_search: null  # a sweeper preset (after _self_: it sets seeds etc.), e.g.
+    # hparams_search=r2_optuna (Optuna, conf/hparams_search/)
   - override hydra/launcher: batched  # a sweep (-m) = one batched rollout (hydra_plugins/)
-  - override hydra/sweeper: calm  # basic sweeper + hydra.sweeper.one_at_a_time (E2)
+  # (the sweeper is Hydra's default, so a user's file or the command line may pick another,
+  #  e.g. hydra/sweeper=optuna; E2 picks the calm sweeper: conf/experiment/e2.yaml)
 
 seed: 0
 seeds: 1

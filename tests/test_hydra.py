@@ -71,7 +71,10 @@ def test_compose_default():
     assert cfg.world.name == "gap" and cfg.robot.name == "r0" and cfg.seed == 0
     assert cfg.experiment is None
     assert cfg.hydra.launcher._target_.endswith("BatchedLauncher")
-    assert cfg.hydra.sweeper._target_.endswith("CalmSweeper")
+    # Hydra's own sweeper by default, so a user's file or the command line can pick another
+    assert cfg.hydra.sweeper._target_.endswith("BasicSweeper")
+    assert _compose(["+experiment=e2"], hydra_cfg=True).hydra.sweeper._target_.endswith(
+        "CalmSweeper")
     validate(C.to_config(_compose()))
 
 

@@ -12,6 +12,7 @@ from calm_jax.results import METRICS_FILE, write_atomic
 from hydra_plugins.calm_batched_launcher import markers
 
 KEY = '{"seed": 0, "world": {"name": "gap"}}'
+CODE = {"version": "0.1.0", "sources_sha256": "ab" * 32}
 METRICS = {"world": "gap", "robot": "r0", "seed": 0, "min_true_h": 0.25, "certificate": []}
 
 
@@ -25,48 +26,58 @@ def _job(d, records: bool = False) -> dict:
 
 def test_marker_round_trips(tmp_path):
     m = _job(tmp_path)
-    assert markers.stored_metrics(tmp_path, KEY, record=False) is None  # files, no marker
-    path = markers.mark_complete(tmp_path, KEY, job=3, overrides="robot=r0 seed=0")
+    assert markers.stored_metrics(tmp_path, KEY, record=False, code=CODE) is None  # no marker
+    path = markers.mark_complete(tmp_path, KEY, job=3, overrides="robot=r0 seed=0", code=CODE)
     assert path == tmp_path / markers.MARKER_FILE
     marker = json.loads(path.read_text())
-    assert marker == {"job_key_sha256": markers.sha256(KEY),
+    assert marker == {"job_key_sha256": markers.sha256(KEY), "code": CODE,
                       "files": {METRICS_FILE: markers.sha256((tmp_path / METRICS_FILE)
                                                              .read_bytes())},
                       "job": 3, "overrides": "robot=r0 seed=0"}
-    assert markers.stored_metrics(tmp_path, KEY, record=False) == m
+    assert markers.stored_metrics(tmp_path, KEY, record=False, code=CODE) == m
     # a job that records needs its records.npz vouched for too
-    assert markers.stored_metrics(tmp_path, KEY, record=True) is None
+    assert markers.stored_metrics(tmp_path, KEY, record=True, code=CODE) is None
 
 
 def test_marker_vouches_for_records(tmp_path):
     m = _job(tmp_path, records=True)
-    markers.mark_complete(tmp_path, KEY, job=0, overrides="")
+    markers.mark_complete(tmp_path, KEY, job=0, overrides="", code=CODE)
     files = json.loads((tmp_path / markers.MARKER_FILE).read_text())["files"]
     assert set(files) == {METRICS_FILE, markers.RECORDS_FILE}
-    assert markers.stored_metrics(tmp_path, KEY, record=True) == m
-    assert markers.stored_metrics(tmp_path, KEY, record=False) == m
+    assert markers.stored_metrics(tmp_path, KEY, record=True, code=CODE) == m
+    assert markers.stored_metrics(tmp_path, KEY, record=False, code=CODE) == m
     (tmp_path / markers.RECORDS_FILE).write_bytes(b"changed")
-    assert markers.stored_metrics(tmp_path, KEY, record=True) is None
-    assert markers.stored_metrics(tmp_path, KEY, record=False) is None  # a listed file changed
+    assert markers.stored_metrics(tmp_path, KEY, record=True, code=CODE) is None
+    assert markers.stored_metrics(tmp_path, KEY, record=False, code=CODE) is None  # file changed
 
 
 def test_no_marker_without_metrics(tmp_path):
     """A task function that wrote no metrics.json (not calm_jax.cli's): nothing to resume."""
-    assert markers.mark_complete(tmp_path, KEY, job=0, overrides="") is None
+    assert markers.mark_complete(tmp_path, KEY, job=0, overrides="", code=CODE) is None
     assert not (tmp_path / markers.MARKER_FILE).exists()
 
 
 def test_changed_key_is_not_complete(tmp_path):
     _job(tmp_path)
-    markers.mark_complete(tmp_path, KEY, job=0, overrides="")
-    assert markers.stored_metrics(tmp_path, KEY.replace("0", "1"), record=False) is None
-    assert markers.stored_metrics(tmp_path, KEY + " ", record=False) is None
+    markers.mark_complete(tmp_path, KEY, job=0, overrides="", code=CODE)
+    assert markers.stored_metrics(tmp_path, KEY.replace("0", "1"), record=False, code=CODE) is None
+    assert markers.stored_metrics(tmp_path, KEY + " ", record=False, code=CODE) is None
+
+
+@pytest.mark.parametrize("field", ["version", "sources_sha256"])
+def test_other_code_is_not_complete(tmp_path, field):
+    """A job computed by other code (another version, or an edited source) is recomputed."""
+    _job(tmp_path)
+    markers.mark_complete(tmp_path, KEY, job=0, overrides="", code=CODE)
+    assert markers.stored_metrics(tmp_path, KEY, record=False, code=CODE) is not None
+    other = CODE | {field: "1.0.0" if field == "version" else "cd" * 32}
+    assert markers.stored_metrics(tmp_path, KEY, record=False, code=other) is None
 
 
 @pytest.mark.parametrize("change", ["rewritten", "same size", "appended", "missing"])
 def test_changed_or_missing_file_is_not_complete(tmp_path, change):
     _job(tmp_path)
-    markers.mark_complete(tmp_path, KEY, job=0, overrides="")
+    markers.mark_complete(tmp_path, KEY, job=0, overrides="", code=CODE)
     f = tmp_path / METRICS_FILE
     data = f.read_bytes()
     if change == "rewritten":
@@ -77,7 +88,7 @@ def test_changed_or_missing_file_is_not_complete(tmp_path, change):
         f.write_bytes(data + b"\n")
     else:
         f.unlink()
-    assert markers.stored_metrics(tmp_path, KEY, record=False) is None
+    assert markers.stored_metrics(tmp_path, KEY, record=False, code=CODE) is None
 
 
 @pytest.mark.parametrize("content", [
@@ -89,7 +100,7 @@ def test_changed_or_missing_file_is_not_complete(tmp_path, change):
 def test_corrupt_marker_is_not_complete(tmp_path, content):
     _job(tmp_path)
     (tmp_path / markers.MARKER_FILE).write_bytes(content)
-    assert markers.stored_metrics(tmp_path, KEY, record=False) is None
+    assert markers.stored_metrics(tmp_path, KEY, record=False, code=CODE) is None
 
 
 @pytest.mark.parametrize("files", [
@@ -101,25 +112,25 @@ def test_marker_with_bad_file_table_is_not_complete(tmp_path, files):
     _job(tmp_path)
     marker = {"job_key_sha256": markers.sha256(KEY), "files": files}
     (tmp_path / markers.MARKER_FILE).write_text(json.dumps(marker))
-    assert markers.stored_metrics(tmp_path, KEY, record=False) is None
+    assert markers.stored_metrics(tmp_path, KEY, record=False, code=CODE) is None
 
 
 def test_marker_of_non_dict_metrics_is_not_complete(tmp_path):
     """metrics.json that is valid JSON but not an object (its hash recorded) is not complete."""
     write_atomic(tmp_path / METRICS_FILE, b"[1, 2]\n")
-    markers.mark_complete(tmp_path, KEY, job=0, overrides="")
+    markers.mark_complete(tmp_path, KEY, job=0, overrides="", code=CODE)
     assert (tmp_path / markers.MARKER_FILE).is_file()
-    assert markers.stored_metrics(tmp_path, KEY, record=False) is None
+    assert markers.stored_metrics(tmp_path, KEY, record=False, code=CODE) is None
 
 
 def test_missing_folder_is_not_complete(tmp_path):
-    assert markers.stored_metrics(tmp_path / "nowhere", KEY, record=False) is None
+    assert markers.stored_metrics(tmp_path / "nowhere", KEY, record=False, code=CODE) is None
     markers.unmark(tmp_path / "nowhere")  # nothing to drop: no error
 
 
 def test_unmark_drops_marker_and_temp_files(tmp_path):
     m = _job(tmp_path, records=True)
-    markers.mark_complete(tmp_path, KEY, job=0, overrides="")
+    markers.mark_complete(tmp_path, KEY, job=0, overrides="", code=CODE)
     # what calm_jax.results.write_atomic leaves behind when killed mid-write
     tmps = [tmp_path / f".{name}.k1ll3d.tmp" for name in (*markers.OUTPUT_FILES,
                                                          markers.MARKER_FILE)]
@@ -134,7 +145,7 @@ def test_unmark_drops_marker_and_temp_files(tmp_path):
     # the outputs stay (the rerun replaces them), but without the marker nothing is complete
     assert json.loads((tmp_path / METRICS_FILE).read_text()) == m
     assert (tmp_path / markers.RECORDS_FILE).is_file()
-    assert markers.stored_metrics(tmp_path, KEY, record=False) is None
+    assert markers.stored_metrics(tmp_path, KEY, record=False, code=CODE) is None
     markers.unmark(tmp_path)  # idempotent
 
 
@@ -148,11 +159,11 @@ def test_marker_is_written_atomically(tmp_path, monkeypatch):
 
     monkeypatch.setattr(os, "fsync", killed)  # the marker's bytes are written, not yet renamed
     with pytest.raises(KeyboardInterrupt):
-        markers.mark_complete(tmp_path, KEY, job=0, overrides="")
+        markers.mark_complete(tmp_path, KEY, job=0, overrides="", code=CODE)
     monkeypatch.undo()
     assert not (tmp_path / markers.MARKER_FILE).exists()
     assert not list(tmp_path.glob(".*.tmp"))
-    assert markers.stored_metrics(tmp_path, KEY, record=False) is None
+    assert markers.stored_metrics(tmp_path, KEY, record=False, code=CODE) is None
 
 
 def test_plugin_modules_import_no_jax():

@@ -8,6 +8,7 @@ means bit-identical floats).
 
 import csv
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -28,10 +29,10 @@ DESIGN_KEYS = set(METRIC_KEYS) | {"world", "robot", "seed"}
 TIMEOUT = 300
 
 
-def _sweep(d: Path, *extra: str) -> subprocess.CompletedProcess:
+def _sweep(d: Path, *extra: str, env=None) -> subprocess.CompletedProcess:
     return subprocess.run([CLI, "-m", *ARGS, f"hydra.sweep.dir={d}", *extra], cwd=d.parent,
                           text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                          timeout=TIMEOUT)
+                          timeout=TIMEOUT, env=env)
 
 
 def _metrics(d: Path) -> dict[int, dict]:
@@ -108,6 +109,28 @@ def test_complete_sweep_is_skipped_and_rerun_true_recomputes_everything(referenc
     after = _mtimes(d, range(N_JOBS))
     assert all(after[k] != before[k] for k in before)  # every file rewritten
     assert _metrics(d) == reference[1]
+
+
+def test_a_code_change_recomputes_complete_jobs(reference, tmp_path):
+    """The marker records the code's identity: the same sweep run by an edited copy of
+    calm_jax (first on PYTHONPATH) recomputes every complete job, to the same metrics (the
+    edit is a comment), and its markers name the other sources."""
+    repo = Path(__file__).resolve().parent.parent
+    src = tmp_path / "src"
+    shutil.copytree(repo / "calm_jax", src / "calm_jax",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(repo / "conf", src / "conf")
+    with open(src / "calm_jax" / "filter.py", "a") as f:
+        f.write("\n# an edit that changes no result\n")
+    d = _copy(reference, tmp_path, "code")
+    p = _sweep(d, env=dict(os.environ, PYTHONPATH=str(src)))
+    assert p.returncode == 0, p.stdout
+    assert "already complete" not in p.stdout
+    assert "6 jobs (6 calm_jax, 0 failed), 1 compilation" in p.stdout
+    assert _metrics(d) == reference[1]
+    old = json.loads((reference[0] / "0" / MARKER).read_text())["code"]
+    new = json.loads((d / "0" / MARKER).read_text())["code"]
+    assert new["version"] == old["version"] and new["sources_sha256"] != old["sources_sha256"]
 
 
 def _assert_no_partial_results(d: Path) -> int:

@@ -19,8 +19,8 @@ it is not simulated again, but still goes through ``run_job`` with a task functi
 its stored metrics without rewriting them. A sweep interrupted (Ctrl-C, kill) therefore resumes
 when the SAME command is rerun with the same ``hydra.sweep.dir`` (Hydra's default one is
 time-stamped: pass it explicitly); a job interrupted before its marker is recomputed. The job
-identity is the resolved config only: after changing the simulator's code, rerun with
-``hydra.launcher.rerun=true``. Options (``hydra.launcher.<name>=...``):
+identity is the resolved config and the code (calm_jax.provenance), so a code change
+recomputes too. Options (``hydra.launcher.<name>=...``):
 
 - ``rerun`` (default false): true recomputes every job, complete or not.
 - ``summary_file`` (default ``summary.csv``; null: none), ``progress`` (default true).
@@ -57,7 +57,7 @@ from hydra.plugins.launcher import Launcher
 from hydra.types import HydraContext, TaskFunction
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
-from calm_jax import handoff
+from calm_jax import handoff, provenance
 from calm_jax.results import METRICS_FILE
 from hydra_plugins.calm_batched_launcher import markers, summary
 
@@ -109,15 +109,20 @@ class _Job:
 
 
 def _stored_task(metrics: dict, idx: int, out_dir: Path) -> TaskFunction:
-    """Task function of a skipped job: its stored metrics (files left untouched)."""
-    def task(cfg: DictConfig) -> dict:
+    """Task function of a skipped job: what its stored metrics say it returned (its objective,
+    or the metrics), files left untouched."""
+    def task(cfg: DictConfig) -> Any:
+        from calm_jax.job_metrics import returned_value
+
         log.info(f"job {idx}: complete from an earlier run ({out_dir / METRICS_FILE}), skipped")
-        return metrics
+        return returned_value(metrics)
 
     return task
 
 
 class BatchedLauncher(Launcher):
+    where = "locally"  # (for the log: where the batched rollouts run)
+
     def __init__(self, summary_file: str | None = "summary.csv", progress: bool = True,
                  rerun: bool = False) -> None:
         super().__init__()
@@ -206,7 +211,7 @@ class BatchedLauncher(Launcher):
         configure_log(self.config.hydra.hydra_logging, self.config.hydra.verbose)
         sweep_dir = Path(str(self.config.hydra.sweep.dir))
         sweep_dir.mkdir(parents=True, exist_ok=True)
-        log.info(f"Launching {len(job_overrides)} jobs locally, batched")
+        log.info(f"Launching {len(job_overrides)} jobs {self.where}, batched")
         jobs = self._compose(job_overrides, initial_job_idx)
         for job in jobs:
             resolved = self._resolved_task_config(job.sweep_config)
@@ -267,7 +272,8 @@ class BatchedLauncher(Launcher):
             if job.key is None:
                 continue
             record = bool(OmegaConf.select(job.task_config, "sim.record", default=False))
-            job.stored = markers.stored_metrics(job.out_dir, job.key, record)
+            job.stored = markers.stored_metrics(job.out_dir, job.key, record,
+                                                provenance.code_identity())
             n += job.stored is not None
         return n
 
@@ -290,7 +296,8 @@ class BatchedLauncher(Launcher):
                 log.warning(f"job {job.idx}: its precomputed result was not used (the task "
                             "config differs from the one batched); it ran on its own")
         if ret.status == JobStatus.COMPLETED:
-            markers.mark_complete(job.out_dir, job.key, job.idx, job.overrides)
+            markers.mark_complete(job.out_dir, job.key, job.idx, job.overrides,
+                                  provenance.code_identity())
         return ret
 
     def _run_job(self, job: _Job, task_function: TaskFunction) -> JobReturn:
@@ -321,6 +328,9 @@ class BatchedLauncher(Launcher):
             return None
         for job, ret in zip(jobs, runs, strict=True):
             if job.task_config is not None:
+                metrics = job.stored
+                if metrics is None and job.result is not None and job.result.error is None:
+                    metrics = job.result.metrics
                 self._rows[job.idx] = summary.job_row(job.idx, job.overrides, job.task_config,
-                                                      ret, job.result)
+                                                      ret, metrics)
         return summary.write_summary(sweep_dir / self.summary_file, self._rows)

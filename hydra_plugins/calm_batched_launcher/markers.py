@@ -3,8 +3,10 @@
 A job's folder is complete when it holds ``metrics.json`` and the marker ``complete.json``,
 written (atomically, by :func:`calm_jax.results.write_atomic`) only after the job COMPLETED. The
 marker records the sha256 of the job's key (:func:`calm_jax.sweep.job_key` of its resolved
-config) and of every output file present then; the folder counts as complete only while both
-still match. Imports only the jax-free :mod:`calm_jax.results` (Hydra's plugin scan runs it).
+config), the identity of the code that computed it (:func:`calm_jax.provenance.code_identity`:
+the package version and a hash of its sources) and the sha256 of every output file present
+then; the folder counts as complete only while all three still match, so a rerun after a code
+change recomputes. Imports only the jax-free :mod:`calm_jax.results` (Hydra's plugin scan runs it).
 """
 
 import hashlib
@@ -24,15 +26,15 @@ def sha256(data: bytes | str) -> str:
     return hashlib.sha256(data.encode() if isinstance(data, str) else data).hexdigest()
 
 
-def stored_metrics(out_dir: Path, key: str, record: bool) -> dict | None:
+def stored_metrics(out_dir: Path, key: str, record: bool, code: dict) -> dict | None:
     """The metrics a previous run wrote in out_dir for the job with this key, if that run
-    completed it (the marker matches the key, lists ``metrics.json`` and, when ``record``,
-    ``records.npz``, and every listed file has its recorded hash); else None (also for a
-    missing or corrupt marker)."""
+    completed it with this ``code`` (the marker matches the key and the code identity, lists
+    ``metrics.json`` and, when ``record``, ``records.npz``, and every listed file has its
+    recorded hash); else None (also for a missing or corrupt marker)."""
     out_dir = Path(out_dir)
     try:
         marker = json.loads((out_dir / MARKER_FILE).read_text())
-        if marker.get("job_key_sha256") != sha256(key):
+        if marker.get("job_key_sha256") != sha256(key) or marker.get("code") != code:
             return None
         files = marker["files"]
         if METRICS_FILE not in files or (record and RECORDS_FILE not in files):
@@ -58,14 +60,17 @@ def unmark(out_dir: Path) -> None:
             tmp.unlink(missing_ok=True)
 
 
-def mark_complete(out_dir: Path, key: str, job: int, overrides: str) -> Path | None:
+def mark_complete(out_dir: Path, key: str, job: int, overrides: str, code: dict
+                  ) -> Path | None:
     """Write the marker of a job that just COMPLETED (atomically, after its files): sha256 of
-    its key and of its output files, its number and overrides; -> the marker, or None (no
-    marker) when out_dir holds no ``metrics.json`` (not a calm_jax.cli task function)."""
+    its key, the code identity, sha256 of its output files, its number and overrides; -> the
+    marker, or None (no marker) when out_dir holds no ``metrics.json`` (not a calm_jax.cli
+    task function)."""
     out_dir = Path(out_dir)
     files = {name: sha256((out_dir / name).read_bytes())
              for name in OUTPUT_FILES if (out_dir / name).is_file()}
     if METRICS_FILE not in files:
         return None
-    marker = {"job_key_sha256": sha256(key), "files": files, "job": job, "overrides": overrides}
+    marker = {"job_key_sha256": sha256(key), "code": code, "files": files, "job": job,
+              "overrides": overrides}
     return write_atomic(out_dir / MARKER_FILE, (json.dumps(marker, indent=2) + "\n").encode())

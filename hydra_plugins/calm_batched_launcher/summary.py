@@ -15,13 +15,13 @@ from omegaconf import DictConfig
 from calm_jax.results import write_atomic
 
 
-def columns() -> list[str]:
-    """The summary's columns, in order."""
+def columns(objective: bool = False) -> list[str]:
+    """The summary's columns, in order (``objective`` after the metrics when a job has one)."""
     from calm_jax import config as C
     from calm_jax.job_metrics import METRIC_KEYS, identifying_fields
 
     return ["job", "overrides", "status", *identifying_fields(C.Config()), "seeds",
-            *METRIC_KEYS, "certificate", "error"]
+            *METRIC_KEYS, *(["objective"] if objective else []), "certificate", "error"]
 
 
 def job_error(ret: JobReturn) -> Exception | None:
@@ -39,9 +39,9 @@ def job_error(ret: JobReturn) -> Exception | None:
 
 
 def job_row(idx: int, overrides: str, task_config: DictConfig, ret: JobReturn,
-            result: Any = None) -> dict[str, Any]:
-    """A calm_jax job's row: metrics from its return value (COMPLETED) or else from its
-    precomputed ``result`` (a calm_jax.sweep.JobResult, if any and not an error)."""
+            metrics: dict | None = None) -> dict[str, Any]:
+    """A calm_jax job's row: metrics from its return value (COMPLETED, when it returned its
+    metrics) or else the given ``metrics`` (precomputed or stored; None if there are none)."""
     from calm_jax import config as C
     from calm_jax.job_metrics import METRIC_KEYS, identifying_fields
 
@@ -53,12 +53,11 @@ def job_row(idx: int, overrides: str, task_config: DictConfig, ret: JobReturn,
         row["seeds"] = cfg.seeds
     except Exception:  # its task function raises this too: the row's error column says why
         pass
-    metrics = None
     if ret.status == JobStatus.COMPLETED and isinstance(ret.return_value, dict):
         metrics = ret.return_value
-    elif result is not None and result.error is None:
-        metrics = result.metrics
     if metrics is not None:
+        if "objective" in metrics:
+            row["objective"] = metrics["objective"]
         row.update({k: metrics[k] for k in ident_keys if k in metrics})
         if "summary" in metrics:  # seeds > 1: the means over seeds (certified: the certified
             # fraction), and every precondition that failed in some seed
@@ -76,7 +75,8 @@ def job_row(idx: int, overrides: str, task_config: DictConfig, ret: JobReturn,
 def write_summary(path: Path, rows: dict[int, dict]) -> Path:
     """Write the rows (by job number, ascending; None as empty) as CSV at path, atomically."""
     buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=columns(), extrasaction="ignore",
+    objective = any("objective" in r for r in rows.values())
+    writer = csv.DictWriter(buf, fieldnames=columns(objective), extrasaction="ignore",
                             lineterminator="\n")
     writer.writeheader()
     for idx in sorted(rows):
