@@ -302,7 +302,8 @@ class TestBatchedLauncherIntegration(IntegrationTestSuite):
 
 def test_plugins_discovered_after_install(tmp_path):
     """From outside the repo, Hydra finds both plugins, and scanning imports no jax and, of
-    calm_jax, only its jax-free hand-off and results modules (the plugin modules stay light)."""
+    calm_jax, only its jax-free hand-off, provenance and results modules (the plugin modules
+    stay light)."""
     code = (
         "import sys\n"
         "from hydra.core.plugins import Plugins\n"
@@ -310,7 +311,7 @@ def test_plugins_discovered_after_install(tmp_path):
         "from hydra.plugins.sweeper import Sweeper\n"
         "p = Plugins.instance()\n"
         "print([c.__name__ for c in p.discover(Launcher) + p.discover(Sweeper)])\n"
-        "light = {'calm_jax', 'calm_jax.handoff', 'calm_jax.results'}\n"
+        "light = {'calm_jax', 'calm_jax.handoff', 'calm_jax.provenance', 'calm_jax.results'}\n"
         "top = {m: m.split('.')[0] for m in sys.modules}\n"
         "print('heavy:', sorted(m for m, t in top.items() if t in ('jax', 'jaxlib')\n"
         "                       or (t == 'calm_jax' and m not in light)))\n"
@@ -320,6 +321,7 @@ def test_plugins_discovered_after_install(tmp_path):
                        capture_output=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "BatchedLauncher" in r.stdout and "CalmSweeper" in r.stdout
+    assert "ChunkedSubmititLauncher" in r.stdout
     assert "heavy: []" in r.stdout
 
 
