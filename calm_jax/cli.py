@@ -31,10 +31,13 @@ def run_job(cfg: DictConfig) -> dict:
     if res.error is not None:
         raise res.error
     results.write_json(out / results.METRICS_FILE, res.metrics)
-    if res.records is not None:
+    c = C.to_config(cfg)
+    if res.records is not None and c.sim.record:
         recs = res.records if isinstance(res.records, dict) else {
             f"seed{i}_{k}": v for i, r in enumerate(res.records) for k, v in r.items()}
         results.write_npz(out / results.RECORDS_FILE, recs)
+    if c.sim.animate:
+        _animate(c, res, out)
     m = res.metrics
     keys = ("reached_goal", "collided", "c_eff", "t_goal", "certified")
     if "summary" in m:  # seeds > 1: the means over seeds (rates for the booleans)
@@ -46,6 +49,22 @@ def run_job(cfg: DictConfig) -> dict:
     log.info("%s/%s seed %s: %s -> %s", m["world"], m["robot"], m["seed"], brief,
              out / results.METRICS_FILE)
     return job_metrics.returned_value(m)
+
+
+def _animate(cfg: C.Config, res, out: Path) -> None:
+    """rollout.gif (seeds = 1) or rollout_seed<s>.gif for the first sim.animate_seeds seeds."""
+    from calm_jax import animate
+    from calm_jax.params import run_params
+
+    recs = [res.records] if cfg.seeds == 1 else res.records[:cfg.sim.animate_seeds]
+    perc = run_params(cfg, cfg.seed, 0).perception
+    for i, rec in enumerate(recs):
+        seed = cfg.seed + i
+        name = "rollout.gif" if cfg.seeds == 1 else f"rollout_seed{seed}.gif"
+        path = animate.animate_rollout(res.world, perc, rec, cfg.sim.dt, out / name,
+                                       title=f"{cfg.world.name} / {cfg.robot.name.upper()} / "
+                                             f"seed {seed}")
+        log.info("animation -> %s", path)
 
 
 @hydra.main(version_base="1.3", config_path=C.CONF_DIR, config_name="config")

@@ -172,6 +172,10 @@ class SimConf:
     goal_tolerance: float = checked(  # [m]
         0.25, ("closed", TINY, 1e3), f"must be finite and in [{TINY:g}, 1e3] m")
     record: bool = checked(False, ("bool",), "must be true or false")  # per-step records (figures)
+    animate: bool = checked(  # write rollout.gif into the job folder (keeps per-step records)
+        False, ("bool",), "must be true or false")
+    animate_seeds: int = checked(  # seeds > 1: animate the first this many
+        3, ("integer", 1, 100), "must be an integer in [1, 100]")
 
 
 FAILURE_STATUSES = ("collided", "deadlocked", "timeout", "nonfinite", "infeasible_steps",

@@ -71,7 +71,7 @@ def static_for(cfg: C.Config, window: int = 0) -> Static:
         working_set=int(sim.working_set),
         window=window, deadlock_steps=int(round(sim.deadlock_time / sim.dt)),
         deadlock_progress=float(sim.deadlock_progress),
-        goal_tolerance=float(sim.goal_tolerance), record=bool(sim.record),
+        goal_tolerance=float(sim.goal_tolerance), record=bool(sim.record or sim.animate),
         dynamics=make_dynamics(cfg.dynamics.name))
 
 

@@ -62,11 +62,13 @@ def chunk_size(static: Static, n: int) -> int:
 @dataclasses.dataclass
 class JobResult:
     """One job's outcome: ``metrics`` (dict; per-seed rows under "seeds" when seeds > 1),
-    ``records`` (per-step arrays when sim.record, else None) or ``error`` (a ConfigError)."""
+    ``records`` (per-step arrays when sim.record or sim.animate, else None; a list per seed
+    when seeds > 1), ``world`` (the job's unpadded world) or ``error`` (a ConfigError)."""
 
     metrics: dict | None = None
-    records: dict | None = None
+    records: dict | list | None = None
     error: Exception | None = None
+    world: World | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -224,5 +226,6 @@ def _run_group(jobs: list[Job], results: list[JobResult], say, name: str) -> Non
     for job in jobs:
         res = results[job.index]
         res.metrics = job_metrics(job.cfg, rows[job.index])
+        res.world = job.world
         rec = recs.get(job.index)
         res.records = rec[0] if rec and job.cfg.seeds == 1 else rec

@@ -199,7 +199,7 @@ def _level_problems(cfg: Config, p: list[str]) -> None:
            f"each finite and in [{TINY:g}, 100] m/s")
     _check(p, all(a <= b for a, b in itertools.pairwise(vs)), "supervisor.v_maxs", vs,
            "must be non-decreasing")
-    if _passes(cfg, "supervisor.speed_scale") and all(_real(v) for v in vs):
+    if _passes(cfg, "supervisor.speed_scale") and vs and all(_real(v) for v in vs):
         _check(p, lambda: max(level_speeds(s)) <= 100, "supervisor.speed_scale", s.speed_scale,
                f"scales max(supervisor.v_maxs) = {max(vs)!r} above 100 m/s")
 

@@ -9,10 +9,10 @@ import tempfile
 from pathlib import Path
 
 os.environ.setdefault("MPLBACKEND", "Agg")
-# One persistent XLA cache per test session, fresh (as on a CI machine) and shared by this
-# process and every calm-jax subprocess the tests start, so a program compiled by one sweep is
-# loaded by the next; the user's ~/.cache/calm_jax is left alone. CALM_JAX_CACHE set by the
-# caller wins (e.g. a folder kept between runs).
+# One persistent XLA cache per test session, fresh (as on a CI machine) and shared by every
+# calm-jax subprocess the tests start, so a program compiled by one sweep is loaded by the next;
+# the user's ~/.cache/calm_jax is left alone (this process keeps JAX's in-memory caches only).
+# CALM_JAX_CACHE set by the caller wins (e.g. a folder kept between runs).
 if "CALM_JAX_CACHE" not in os.environ:
     os.environ["CALM_JAX_CACHE"] = tempfile.mkdtemp(prefix="calm_jax_tests_xla_")
     atexit.register(shutil.rmtree, os.environ["CALM_JAX_CACHE"], True)
@@ -23,9 +23,15 @@ import pytest  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
-from calm_jax import runtime  # noqa: E402
 
-runtime.enable_compilation_cache()  # the session's cache (above) for in-process compiles too
+@pytest.fixture(autouse=True)
+def _keep_the_sessions_process_state(monkeypatch):
+    """A test that runs a command-line tool in-process (reproduce.main, bench.main, ...) leaves
+    this process as it was: no persistent cache switched on mid-session, XLA_FLAGS restored."""
+    from calm_jax import runtime
+
+    monkeypatch.setattr(runtime, "setup_process", lambda: None)
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
 
 
 @pytest.fixture(scope="session")

@@ -121,3 +121,27 @@ def test_early_exit_and_tiling_match_the_full_horizon_scan():
         else:
             assert np.array_equal(a, b, equal_nan=True), k
             assert np.array_equal(a, t, equal_nan=True), k
+
+
+def test_frame_steps_decimate_to_the_alive_steps():
+    from calm_jax.animate import MAX_FRAMES, frame_steps
+
+    alive = np.arange(3000) < 2345
+    steps = frame_steps(alive)
+    assert len(steps) <= MAX_FRAMES + 1 and steps[0] == 0 and steps[-1] == 2344
+    assert np.all(np.diff(steps) > 0) and np.all(alive[steps])
+    assert list(frame_steps(np.ones(5, bool))) == [0, 1, 2, 3, 4]
+
+
+def test_sim_animate_writes_a_gif_per_seed(scenarios, run_app, tmp_path):
+    """calm-jax robot=r2 seeds=2 sim.animate=true (the app in-process; it reuses the
+    scenarios' compiled program): one GIF per animated seed, a frame per step of the 0.4 s
+    run, and no records.npz (the records are kept for the animation only)."""
+    from PIL import Image
+
+    assert run_app("robot=r2", "seeds=2", "sim.horizon=0.4", "sim.animate=true",
+                   "sim.animate_seeds=2", f"hydra.run.dir={tmp_path}") == 0
+    for s in (0, 1):
+        with Image.open(tmp_path / f"rollout_seed{s}.gif") as im:
+            assert im.n_frames == round(0.4 / 0.02) and im.size[0] >= 600
+    assert (tmp_path / "metrics.json").is_file() and not (tmp_path / "records.npz").exists()
