@@ -175,6 +175,22 @@ def seed_group(cfg: C.Config, n: int) -> Group:
     return build_group([Job(i, C.replace(cfg, seed=i), world) for i in range(n)])
 
 
+def group_jobs(cfgs: list[Any]) -> tuple[dict[tuple, list[Job]], dict[int, JobResult]]:
+    """Validate jobs (Config or DictConfig) and group the valid ones by
+    :func:`calm_jax.params.group_key`; -> (groups, {index: JobResult(error=...)} of the others)."""
+    groups: dict[tuple, list[Job]] = {}
+    invalid: dict[int, JobResult] = {}
+    for j, raw in enumerate(cfgs):
+        try:
+            cfg, world = validate_job(C.to_config(raw))
+        except (C.ConfigError, ValueError, TypeError) as e:
+            invalid[j] = JobResult(error=e if isinstance(e, C.ConfigError)
+                                   else C.ConfigError([str(e)]))
+            continue
+        groups.setdefault(group_key(cfg), []).append(Job(j, cfg, world))
+    return groups, invalid
+
+
 def run_configs(cfgs: list[Any], *, progress: Callable[[str], None] | None = None
                 ) -> list[JobResult]:
     """Run every job (Config or DictConfig); one compiled call per group.
@@ -182,15 +198,8 @@ def run_configs(cfgs: list[Any], *, progress: Callable[[str], None] | None = Non
     Invalid jobs get ``JobResult(error=...)`` and do not stop the others.
     """
     say = progress or (lambda msg: None)
-    results = [JobResult() for _ in cfgs]
-    groups: dict[tuple, list[Job]] = {}
-    for j, raw in enumerate(cfgs):
-        try:
-            cfg, world = validate_job(C.to_config(raw))
-        except (C.ConfigError, ValueError, TypeError) as e:
-            results[j].error = e if isinstance(e, C.ConfigError) else C.ConfigError([str(e)])
-            continue
-        groups.setdefault(group_key(cfg), []).append(Job(j, cfg, world))
+    groups, invalid = group_jobs(cfgs)
+    results = [invalid.get(j) or JobResult() for j in range(len(cfgs))]
     for gi, jobs in enumerate(groups.values()):
         _run_group(jobs, results, say, f"group {gi + 1}/{len(groups)}")
     return results

@@ -86,25 +86,13 @@ def run_chunk(cfgs: list) -> tuple[list, int]:
 
 
 def chunks_of(cfgs: list, chunk_size: int) -> tuple[list[list[int]], dict[int, Any]]:
-    """Validated configs split into chunks of at most chunk_size that share a group key (so a
-    chunk is one compiled call); -> (chunks of indices into cfgs, {index: JobResult} of the
-    invalid ones)."""
-    from calm_jax import config as C
-    from calm_jax.params import group_key
-    from calm_jax.sweep import JobResult
-    from calm_jax.validate import validate
+    """Configs split into chunks of at most chunk_size valid jobs that share a group key (so a
+    chunk is one compiled call, :func:`calm_jax.sweep.group_jobs`); -> (chunks of indices into
+    cfgs, {index: JobResult} of the invalid ones)."""
+    from calm_jax.sweep import group_jobs
 
-    groups: dict[tuple, list[int]] = {}
-    invalid = {}
-    for i, raw in enumerate(cfgs):
-        try:
-            cfg = validate(C.to_config(raw))
-        except (C.ConfigError, ValueError, TypeError) as e:
-            invalid[i] = JobResult(error=e if isinstance(e, C.ConfigError)
-                                   else C.ConfigError([str(e)]))
-            continue
-        groups.setdefault(group_key(cfg), []).append(i)
-    chunks = [g[lo:lo + chunk_size] for g in groups.values()
+    groups, invalid = group_jobs(cfgs)
+    chunks = [[job.index for job in g[lo:lo + chunk_size]] for g in groups.values()
               for lo in range(0, len(g), chunk_size)]
     return chunks, invalid
 
