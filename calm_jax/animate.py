@@ -17,7 +17,6 @@ import numpy as np  # noqa: E402
 from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
 
 from calm_jax.constants import D_ROBOT  # noqa: E402
-from calm_jax.perception import Perception  # noqa: E402
 from calm_jax.plots import draw_world  # noqa: E402
 from calm_jax.world import World  # noqa: E402
 
@@ -44,7 +43,7 @@ def _binding(world: World, x: np.ndarray) -> tuple[int, float]:
     return k, float(h[k])
 
 
-def animate_rollout(world: World, perc: Perception, rec: dict, dt: float, path,
+def animate_rollout(world: World, rec: dict, dt: float, path,
                     title: str = "") -> Path:
     """Write the GIF of one run's records ``rec`` (per-step arrays of ``rollout.record``:
     x, x_hat, eps, u, margin, level, beta, v_max, alive, ...) in ``world`` to ``path``
@@ -58,7 +57,7 @@ def animate_rollout(world: World, perc: Perception, rec: dict, dt: float, path,
 
     span = np.asarray(world.hi) - np.asarray(world.lo)
     fig, ax = plt.subplots(figsize=(10, 10 * float(span[1] / span[0]) + 1.6))
-    draw_world(ax, world, perc, field=False)
+    draw_world(ax, world, None, field=False)  # (no noise field: perception unused)
     path_line, = ax.plot([], [], "-", color="tab:green", lw=1.2, zorder=5, label="true path")
     body = plt.Circle((0, 0), D_ROBOT / 2, fc="tab:green", ec="k", alpha=0.45, zorder=6)
     err = plt.Circle((0, 0), 0.0, fill=False, ec="tab:orange", lw=1.5, zorder=7,

@@ -54,14 +54,12 @@ def run_job(cfg: DictConfig) -> dict:
 def _animate(cfg: C.Config, res, out: Path) -> None:
     """rollout.gif (seeds = 1) or rollout_seed<s>.gif for the first sim.animate_seeds seeds."""
     from calm_jax import animate
-    from calm_jax.params import run_params
 
     recs = [res.records] if cfg.seeds == 1 else res.records[:cfg.sim.animate_seeds]
-    perc = run_params(cfg, cfg.seed, 0).perception
     for i, rec in enumerate(recs):
         seed = cfg.seed + i
         name = "rollout.gif" if cfg.seeds == 1 else f"rollout_seed{seed}.gif"
-        path = animate.animate_rollout(res.world, perc, rec, cfg.sim.dt, out / name,
+        path = animate.animate_rollout(res.world, rec, cfg.sim.dt, out / name,
                                        title=f"{cfg.world.name} / {cfg.robot.name.upper()} / "
                                              f"seed {seed}")
         log.info("animation -> %s", path)

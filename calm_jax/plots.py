@@ -38,7 +38,7 @@ def noise_field(world: World, perc: Perception, n: int = 200):
     return xs, ys, np.asarray(sig).reshape(n, n)
 
 
-def draw_world(ax, world: World, perc: Perception, *, field=True):
+def draw_world(ax, world: World, perc: Perception | None, *, field=True):
     """Obstacles (grey), h = 0 contours (white), beacons (black), start/goal, route (cyan)."""
     m = np.asarray(world.obstacle_mask)
     if field:

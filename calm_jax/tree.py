@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from typing import Any, TypeVar
+from typing import TypeVar
 
 import jax
 import jax.numpy as jnp
@@ -14,19 +14,12 @@ import numpy as np
 T = TypeVar("T")
 
 
-def static_field(**kwargs) -> Any:
-    """A dataclass field kept as pytree metadata (hashable, part of the treedef), not a leaf."""
-    return dataclasses.field(metadata={"static": True}, **kwargs)
-
-
 def pytree_dataclass(cls: type[T]) -> type[T]:
-    """Make ``cls`` a frozen dataclass whose fields are pytree leaves (those declared with
-    :func:`static_field` are metadata), and give it ``replace(**changes)``."""
+    """Make ``cls`` a frozen dataclass whose fields are all pytree leaves, and give it
+    ``replace(**changes)``."""
     cls = dataclasses.dataclass(frozen=True)(cls)
-    fields = dataclasses.fields(cls)
     jax.tree_util.register_dataclass(
-        cls, data_fields=[f.name for f in fields if not f.metadata.get("static")],
-        meta_fields=[f.name for f in fields if f.metadata.get("static")])
+        cls, data_fields=[f.name for f in dataclasses.fields(cls)], meta_fields=[])
     cls.replace = lambda self, **changes: dataclasses.replace(self, **changes)
     return cls
 
