@@ -5,15 +5,24 @@ Problem (DESIGN.md section 4)::
 
     minimise ||u - u_nom||^2  over u in R^2
     s.t.     G_k . u - b_k ||u|| >= c_k     for every unmasked row k   (b_k >= 0)
-             |u_0| <= v_max, |u_1| <= v_max
+             lo_i <= u_i <= hi_i            for i = 0, 1               (the input box)
+
+The box is per axis and may be asymmetric (a unicycle's forward speed in ``[v_min, v_max]``,
+``v_min`` 0 or negative, with a symmetric turn input; a double integrator's acceleration
+box), so ``u = 0`` may lie on a face or even outside the box. Its faces are the rows
+``-u_0 >= -hi_0``, ``u_0 >= lo_0``, ``-u_1 >= -hi_1``, ``u_1 >= lo_1`` (``G = -e_0, e_0,
+-e_1, e_1``, ``b = 0``; ``c = 0`` for a face through the origin). A scalar half-width ``v`` is
+the box ``[-v, v]^2``.
 
 Every row is convex (``-b ||u||`` is concave for ``b >= 0``), so the problem is convex and its
-optimum is the unique KKT point. In 2-D at most two constraints are active there, so the
-optimum is one of these closed-form candidates (the active set of each in brackets):
+optimum is the unique KKT point. In 2-D at most two pieces are active there (among rows, box
+faces and the apex ``u = 0`` of the cones), so the optimum is one of these closed-form
+candidates (the active set of each in brackets):
 
-1. ``clip(u_nom)`` [box faces only; the optimum of the box alone, hence of the whole problem
-   whenever it satisfies every row];
-2. ``u = 0`` [the apex of the cones, where ``||u||`` is not differentiable];
+1. ``clip(u_nom)`` (per axis, into ``[lo_i, hi_i]``) [box faces only; the optimum of the box
+   alone, hence of the whole problem whenever it satisfies every row];
+2. ``u = 0`` [the apex of the cones, where ``||u||`` is not differentiable, alone or with a
+   face through it; where the box excludes 0 its clipped copy is merely an extra candidate];
 3. the projection of ``u_nom`` on each cone row alone, ``u(mu) = shrink(u_nom + mu G, mu b)``
    with the multiplier ``mu`` the root of a monotone scalar equation (Newton; exact after one
    step for a half-plane) [one row];
@@ -21,11 +30,14 @@ optimum is one of these closed-form candidates (the active set of each in bracke
    ``u = rho e``, ``||e|| = 1``, both rows active means ``rho (G_i . e - b_i) = c_i`` and
    ``rho (G_j . e - b_j) = c_j``; eliminating ``rho`` gives the line
    ``(c_i G_j - c_j G_i) . e = c_i b_j - c_j b_i`` met by the unit circle at two directions
-   ``e``, each with one ``rho`` [two rows].
+   ``e``, each with one ``rho`` [two rows; a face through the origin, ``c_j = 0``, gives the
+   two directions along the face, and where also ``c_i = 0`` both boundaries meet only at the
+   apex, candidate 2 (or, degenerately, along a common ray: then candidate 1 or 2)].
 
 Pairs of box faces are not needed: if only faces are active the optimum is candidate 1. Each
 candidate is clipped into the box and checked by direct evaluation of its slacks; the cheapest
-one that satisfies every row up to a rounding-level tolerance wins.
+one that satisfies every row up to a rounding-level tolerance wins (extra candidates are
+therefore harmless).
 
 **Working set (exact pruning).** Enumerating all K rows costs O(K^2) candidates times O(K)
 slack evaluations. The problem restricted to a subset W of the rows is a relaxation of the full
@@ -42,9 +54,10 @@ full problem.
 **Infeasible problems** return the exact minimiser of the worst raw violation
 ``max_k (c_k - G_k . u + b_k ||u||)`` over the box (DESIGN section 4), again on a working set
 with the same relaxation argument. Its epigraph is convex in ``(u, t)``, so the minimiser has at
-most three active pieces among rows and box faces, and the candidates are closed forms too:
-the box corners, ``u = 0``, one row's minimum along a box face, two rows equal on a face, two
-rows equal where their gradients balance (a quadratic in the weight), and three rows equal.
+most three active pieces among rows, box faces and the apex, and the candidates are closed
+forms too: the box corners ``(lo_0 or hi_0, lo_1 or hi_1)``, ``u = 0``, one row's minimum along
+each box face, two rows equal on a face, two rows equal where their gradients balance (a
+quadratic in the weight), and three rows equal.
 
 Derivatives (``jax.grad`` through the result) are those of the winning closed form (for a
 projection, the implicit-function derivative of its multiplier); the working-set rounds run on
@@ -76,7 +89,8 @@ MINMAX_EXTRA = 1
 NORM_BOUNDS = ("exact", "conservative")
 
 _SQRT2 = math.sqrt(2.0)
-# Unit box rows: -s e_i . u >= -v_max for the faces u_0 <= v, u_0 >= -v, u_1 <= v, u_1 >= -v.
+# Unit box face rows G . u >= c for the faces u_0 <= hi_0, u_0 >= lo_0, u_1 <= hi_1, u_1 >= lo_1
+# (c = -hi_0, lo_0, -hi_1, lo_1: see _Box.face_c).
 _BOX_G = np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, -1.0], [0.0, 1.0]])
 
 
@@ -99,6 +113,45 @@ class FilterResult(NamedTuple):
     active: jax.Array
     converged: jax.Array
     rounds: jax.Array
+
+
+class _Box(NamedTuple):
+    """The input box ``lo_i <= u_i <= hi_i`` (``hi >= lo``): ``lo``, ``hi`` ``(2,)``. For a
+    scalar half-width ``v`` it is ``lo = -v``, ``hi = v``, and every quantity below has the
+    symmetric box's value bit for bit; ``half`` then keeps ``v`` itself, from which the
+    differentiated quantities (:meth:`clip`, :meth:`face_c`, :meth:`max_norm`) are formed as
+    they always were, so that derivatives with respect to ``v`` are summed in the same order
+    too. (``half`` is None for a ``(2, 2)`` box.)"""
+
+    lo: jax.Array
+    hi: jax.Array
+    half: jax.Array | None = None
+
+    def clip(self, u):
+        """``u`` ``(2,)`` clipped into the box, per axis."""
+        if self.half is not None:
+            return jnp.clip(u, -self.half, self.half)
+        return jnp.clip(u, self.lo, self.hi)
+
+    def reach(self):
+        """Largest ``|u_i|`` in the box per axis, ``max(|lo_i|, |hi_i|)`` -> ``(2,)`` (``v``
+        for the symmetric box)."""
+        return jnp.maximum(jnp.abs(self.lo), jnp.abs(self.hi))
+
+    def face_c(self):
+        """Right-hand sides of the face rows ``_BOX_G . u >= c``: ``(-hi_0, lo_0, -hi_1, lo_1)``
+        -> ``(4,)``."""
+        if self.half is not None:
+            return -jnp.broadcast_to(self.half, (4,))
+        return jnp.stack([-self.hi[0], self.lo[0], -self.hi[1], self.lo[1]])
+
+    def max_norm(self):
+        """Largest ``||u||`` over the box, the norm of :meth:`reach` (``sqrt(2) v`` for equal
+        reaches, as a product, so the symmetric box gets exactly its old bound)."""
+        if self.half is not None:
+            return _SQRT2 * self.half
+        r = self.reach()
+        return jnp.where(r[0] == r[1], _SQRT2 * r[0], norm2(r[0], r[1]))
 
 
 class _Rows(NamedTuple):
@@ -249,7 +302,7 @@ def _flat_index(shape, dtype, offset):
     return index
 
 
-def _evaluate(cx, cy, rows, u_nom, v, rtol, offset, n_bits, minmax):
+def _evaluate(cx, cy, rows, u_nom, box, rtol, offset, n_bits, minmax):
     """Clip candidates ``(...)`` into the box, check them against ``rows``, rank them;
     -> the smallest ``packed`` rank (an integer scalar).
 
@@ -262,7 +315,7 @@ def _evaluate(cx, cy, rows, u_nom, v, rtol, offset, n_bits, minmax):
     first). This, and the unrolled rows loop, keep the whole evaluation one vectorised
     reduction: an argmin, a second consumer of the candidates or a reduction over a short row
     axis each cost several times more on CPU."""
-    cx, cy = jnp.clip(cx, -v, v), jnp.clip(cy, -v, v)
+    cx, cy = jnp.clip(cx, box.lo[0], box.hi[0]), jnp.clip(cy, box.lo[1], box.hi[1])
     n = norm2(cx, cy)
     feasible = jnp.ones(cx.shape, bool)
     violation = jnp.full(cx.shape, -jnp.inf if minmax else 0.0, cx.dtype)
@@ -275,7 +328,9 @@ def _evaluate(cx, cy, rows, u_nom, v, rtol, offset, n_bits, minmax):
     if minmax:
         rank = violation
     else:
-        worst = 1.0 + (jnp.abs(u_nom[0]) + jnp.abs(u_nom[1]) + 2.0 * v) ** 2
+        # (|u - u_nom| <= |u_nom| + reach per axis; reach_0 + reach_1 = 2 v when symmetric)
+        reach = box.reach()
+        worst = 1.0 + (jnp.abs(u_nom[0]) + jnp.abs(u_nom[1]) + (reach[0] + reach[1])) ** 2
         cost = (cx - u_nom[0]) ** 2 + (cy - u_nom[1]) ** 2
         rank = jnp.where(feasible, cost, worst + violation)
     bits = jax.lax.bitcast_convert_type(rank, _INT[rank.dtype.itemsize])
@@ -287,12 +342,12 @@ def _evaluate(cx, cy, rows, u_nom, v, rtol, offset, n_bits, minmax):
 _INT = {4: jnp.int32, 8: jnp.int64}
 
 
-def _select(groups, rows, u_nom, v, rtol, minmax):
+def _select(groups, rows, u_nom, box, rtol, minmax):
     """The winning candidate of ``groups`` (a list of ``(cx, cy)`` arrays) against ``rows``;
     -> ``(group, index)`` int32 scalars (index: C-order flat index within its group)."""
     offsets = np.cumsum([0] + [g[0].size for g in groups])
     n_bits = int(offsets[-1] - 1).bit_length()
-    packed = jnp.min(jnp.stack([_evaluate(cx, cy, rows, u_nom, v, rtol, int(o), n_bits, minmax)
+    packed = jnp.min(jnp.stack([_evaluate(cx, cy, rows, u_nom, box, rtol, int(o), n_bits, minmax)
                                 for (cx, cy), o in zip(groups, offsets, strict=False)]))
     flat = (packed & ((1 << n_bits) - 1)).astype(jnp.int32)
     group = jnp.sum(flat >= offsets[1:-1]).astype(jnp.int32)
@@ -332,8 +387,8 @@ def _take_rows(rows, W):
     return _Rows(*(jnp.sum(jnp.where(hot, x[None, :], 0.0), 1) for x in rows))
 
 
-def _with_box(rows, box):
-    return _Rows(*(jnp.concatenate([x, y]) for x, y in zip(rows, box, strict=True)))
+def _with_box(rows, faces):
+    return _Rows(*(jnp.concatenate([x, y]) for x, y in zip(rows, faces, strict=True)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -350,11 +405,11 @@ def _qp_candidates(rows, with_box, ux, uy, projection_steps):
             (jnp.where(valid, vx, 0.0), jnp.where(valid, vy, 0.0))], mu  # invalid: u = 0
 
 
-def _qp_point(group, index, rows, with_box, u_nom, v, mu_k):
+def _qp_point(group, index, rows, with_box, u_nom, box, mu_k):
     """The closed form of QP candidate ``(group, index)`` on ``rows`` (k), clipped into the
     box; ``mu_k`` is the multiplier of the projection row ``min(index, k - 1)``."""
     n_cone = rows.c.shape[0]
-    u_box = jnp.clip(u_nom, -v, v)
+    u_box = box.clip(u_nom)
     row = _Rows(*(_pick(x, jnp.minimum(index, n_cone - 1)) for x in rows))
     u_proj = jnp.stack(_projection(mu_k, row, u_nom[0], u_nom[1]))
     width = n_cone + 4
@@ -365,7 +420,7 @@ def _qp_point(group, index, rows, with_box, u_nom, v, mu_k):
     u_vertex = jnp.where(valid, jnp.stack([vx, vy]), 0.0)
     u = jnp.where(group == 0, jnp.where(index == 0, u_box, 0.0),
                   jnp.where(group == 1, u_proj, u_vertex))
-    return jnp.clip(u, -v, v)
+    return box.clip(u)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -397,28 +452,36 @@ def _combinations(fields, r):
     return [tuple(jnp.concatenate(col) for col in zip(*p, strict=True)) for p in parts]
 
 
-def _minmax_candidates(m, v):
+def _minmax_candidates(m, box):
     """Candidates for ``min_u max_k f_k(u)`` over the box, ``f_k = c_k - G_k . u + b_k ||u||``,
     on rows ``m = (gx, gy, c, b)`` (each ``(k,)``, one common scale); -> list of ``(cx, cy)``.
 
-    In the epigraph ``(u, t)`` at most three pieces are active (rows or box faces), so the
-    minimiser is one of: a corner or ``u = 0``; one row's minimum along a face (where
-    ``b > |G_other|``, ``u_other = v G_other / sqrt(b^2 - G_other^2)``); two rows equal on a
-    face (the difference row's boundary met by the face, :func:`_vertex`); two rows equal where
+    In the epigraph ``(u, t)`` at most three pieces are active (rows, box faces or the apex),
+    so the minimiser is one of: a corner ``(lo_0 or hi_0, lo_1 or hi_1)`` or ``u = 0``; one
+    row's minimum along each face ``u_i = a`` (``a`` one of ``lo_i``, ``hi_i``; where
+    ``b > |G_other|``, ``u_other = |a| G_other / sqrt(b^2 - G_other^2)``, the stationary point
+    of ``-G_other u_other + b sqrt(a^2 + u_other^2)``); two rows equal on a face (the difference
+    row's boundary met by the face row, :func:`_vertex`); two rows equal where
     ``w (lam) = lam G_i + (1 - lam) G_j`` has norm ``lam b_i + (1 - lam) b_j`` (their gradients
     balance: ``u`` along ``w``); three rows equal (two difference rows' boundaries)."""
     gx, gy, c, b = m
     k = c.shape[0]
-    zero = jnp.zeros_like(v)
-    corners = (jnp.stack([v, v, -v, -v, zero]), jnp.stack([v, -v, v, -v, zero]))
+    (lo_x, lo_y), (hi_x, hi_y) = box.lo, box.hi
+    zero = jnp.zeros_like(hi_x)
+    corners = (jnp.stack([hi_x, hi_x, lo_x, lo_x, zero]), jnp.stack([hi_y, lo_y, hi_y, lo_y, zero]))
 
     def along_face(g_other):
         d = b * b - g_other * g_other
-        return jnp.where(d > 0, v * g_other / safe_sqrt(jnp.where(d > 0, d, 1.0)), 0.0)
+        root = safe_sqrt(jnp.where(d > 0, d, 1.0))
+        return lambda a: jnp.where(d > 0, jnp.abs(a) * g_other / root, 0.0)
 
-    y_on_x, x_on_y = along_face(gy), along_face(gx)  # (k,)
-    vk = jnp.broadcast_to(v, (k,))
-    one_row = (jnp.stack([vk, -vk, x_on_y, x_on_y]), jnp.stack([y_on_x, y_on_x, vk, -vk]))
+    y_on_x, x_on_y = along_face(gy), along_face(gx)  # face value -> (k,)
+
+    def full(a):
+        return jnp.broadcast_to(a, (k,))
+
+    one_row = (jnp.stack([full(hi_x), full(lo_x), x_on_y(hi_y), x_on_y(lo_y)]),
+               jnp.stack([y_on_x(hi_x), y_on_x(lo_x), full(hi_y), full(lo_y)]))
 
     def minus(p, q):
         return tuple(x - y for x, y in zip(p, q, strict=True))
@@ -427,8 +490,9 @@ def _minmax_candidates(m, v):
     if k >= 2:
         ri, rj = _combinations(m, 2)
         d = minus(ri, rj)  # row i minus row j: its boundary is where f_i = f_j, (P,)
-        faces = (jnp.asarray(_BOX_G[:, 0], v.dtype), jnp.asarray(_BOX_G[:, 1], v.dtype),
-                 -jnp.broadcast_to(v, (4,)), jnp.zeros((4,), v.dtype))
+        dtype = zero.dtype
+        faces = (jnp.asarray(_BOX_G[:, 0], dtype), jnp.asarray(_BOX_G[:, 1], dtype),
+                 box.face_c(), jnp.zeros((4,), dtype))
         fx, fy, ok = _vertex(tuple(x[None, :, None] for x in d),
                              tuple(x[None, None, :] for x in faces), _SIGNS[:, None, None])
         cands.append((jnp.where(ok, fx, 0.0), jnp.where(ok, fy, 0.0)))
@@ -519,8 +583,9 @@ def _rounds(solve, init, max_rounds):
         lambda s: solve(s, jnp.where(s.rounds == 0, s.W, _swap(s))), init)
 
 
-def _qp_phase(rows, box, u_nom, v, W0, box_ok, rtol, projection_steps, max_rounds):
-    """The QP on stop-gradient ``rows`` (K) from working set ``W0`` -> :class:`_Round`
+def _qp_phase(rows, faces, u_nom, box, W0, box_ok, rtol, projection_steps, max_rounds):
+    """The QP on stop-gradient ``rows`` (K), box ``box`` (:class:`_Box`) and its normalised
+    face rows ``faces`` (4) from working set ``W0`` -> :class:`_Round`
     (``certified``: the optimum of all rows; done and not certified: the relaxation on ``W``
     is infeasible, hence so is the full problem). ``box_ok``: ``clip(u_nom)`` is feasible,
     nothing to do."""
@@ -528,11 +593,11 @@ def _qp_phase(rows, box, u_nom, v, W0, box_ok, rtol, projection_steps, max_round
 
     def solve(s, W):
         rw = _take_rows(rows, W)
-        wb = _with_box(rw, box)
+        wb = _with_box(rw, faces)
         groups, mu = _qp_candidates(rw, wb, u_nom[0], u_nom[1], projection_steps)
-        group, index = _select(groups, rw, u_nom, v, rtol, minmax=False)
+        group, index = _select(groups, rw, u_nom, box, rtol, minmax=False)
         mu_k = _pick(mu, jnp.minimum(index, rw.c.shape[0] - 1))
-        u = _qp_point(group, index, rw, wb, u_nom, v, mu_k)
+        u = _qp_point(group, index, rw, wb, u_nom, box, mu_k)
         slack, tol = _norm_slack(rows, u, rtol)
         violated = slack < -tol
         optimal = ~jnp.any(violated)
@@ -541,17 +606,17 @@ def _qp_phase(rows, box, u_nom, v, W0, box_ok, rtol, projection_steps, max_round
                       optimal, s.rounds + 1)
 
     K = rows.c.shape[0]
-    init = _Round(W0, zero, zero, jnp.zeros((), u_nom.dtype), jnp.clip(u_nom, -v, v),
+    init = _Round(W0, zero, zero, jnp.zeros((), u_nom.dtype), box.clip(u_nom),
                   jnp.zeros((), u_nom.dtype),
                   jnp.zeros((K,), u_nom.dtype), jnp.zeros((K,), bool), jnp.asarray(2, jnp.int32),
                   box_ok, box_ok, zero)
     return _rounds(solve, init, max_rounds)
 
 
-def _minmax_phase(rows, u0, v, W0, skip, rtol, max_rounds):
-    """``min_u max_k`` raw violation over the box on stop-gradient ``rows`` (K) from working
-    set ``W0`` and the point ``u0`` -> :class:`_Round` (``certified``: the minimiser for all
-    rows). ``skip``: nothing to do (the QP phase was certified)."""
+def _minmax_phase(rows, u0, box, W0, skip, rtol, max_rounds):
+    """``min_u max_k`` raw violation over ``box`` (:class:`_Box`) on stop-gradient ``rows``
+    (K) from working set ``W0`` and the point ``u0`` -> :class:`_Round` (``certified``: the
+    minimiser for all rows). ``skip``: nothing to do (the QP phase was certified)."""
     K = rows.c.shape[0]
     zero = jnp.zeros((), jnp.int32)
     f_u = jnp.zeros((2,), u0.dtype)  # (the QP cost does not enter the min-max ranks)
@@ -560,12 +625,12 @@ def _minmax_phase(rows, u0, v, W0, skip, rtol, max_rounds):
         rw = _take_rows(rows, W)
         common = rw.scale / jnp.max(rw.scale)
         groups = _minmax_candidates((rw.gx * common, rw.gy * common, rw.c * common,
-                                     rw.b * common), v)
+                                     rw.b * common), box)
         # one flat array: one evaluation to trace and compile (this phase runs rarely)
         cx = jnp.concatenate([jnp.ravel(g[0]) for g in groups])
         cy = jnp.concatenate([jnp.ravel(g[1]) for g in groups])
-        group, index = _select([(cx, cy)], rw, f_u, v, rtol, minmax=True)
-        u = jnp.clip(_take_candidate(cx, cy, index), -v, v)
+        group, index = _select([(cx, cy)], rw, f_u, box, rtol, minmax=True)
+        u = box.clip(_take_candidate(cx, cy, index))
         slack, tol = _norm_slack(rows, u, rtol)
         raw, tol = -slack * rows.scale, tol * rows.scale
         in_w = _members(W, K)
@@ -583,6 +648,19 @@ def _minmax_phase(rows, u0, v, W0, skip, rtol, max_rounds):
                   jnp.zeros((K,), u0.dtype),
                   jnp.zeros((K,), bool), zero, skip, skip, zero)
     return _rounds(solve, init, max_rounds)
+
+
+def _as_box(box, dtype):
+    """The ``box`` argument of :func:`safety_filter` (a half-width ``()`` or bounds ``(2, 2)``)
+    -> :class:`_Box`."""
+    box = jnp.asarray(box, dtype)
+    if box.shape == ():
+        v = jnp.maximum(box, 0.0)
+        return _Box(jnp.broadcast_to(-v, (2,)), jnp.broadcast_to(v, (2,)), v)
+    if box.shape == (2, 2):
+        return _Box(box[0], jnp.maximum(box[1], box[0]))
+    raise ValueError("box must be a scalar half-width or a (2, 2) array [lo, hi] of per-axis "
+                     f"bounds, got shape {box.shape}")
 
 
 def _check_static(working_set, norm_bound, projection_steps, max_rounds):
@@ -606,7 +684,7 @@ def safety_filter(
     u_nom,
     G,
     c,
-    v_max,
+    box,
     b=None,
     *,
     mask=None,
@@ -615,12 +693,18 @@ def safety_filter(
     norm_bound="exact",
     projection_steps=PROJECTION_STEPS,
 ) -> FilterResult:
-    """Minimise ``||u - u_nom||^2`` s.t. ``G_k u - b_k ||u|| >= c_k`` and ``|u_i| <= v_max``.
+    """Minimise ``||u - u_nom||^2`` s.t. ``G_k u - b_k ||u|| >= c_k`` and
+    ``lo_i <= u_i <= hi_i``.
 
     Args:
       u_nom: ``(2,)`` nominal input.
       G: ``(K, 2)`` constraint gradients; c: ``(K,)`` right-hand sides.
-      v_max: ``()`` box half-width (negative values are treated as 0).
+      box: the input box, either ``()``: a half-width ``v``, the box ``[-v, v]^2`` (negative
+        values are treated as 0); or ``(2, 2)``: ``box[0] = (lo_0, lo_1)`` the lower bounds,
+        ``box[1] = (hi_0, hi_1)`` the upper bounds, per axis and possibly asymmetric (``u = 0``
+        may lie on a face or outside the box). Where ``hi_i < lo_i``, ``hi_i = lo_i`` is used
+        (the axis is pinned to ``lo_i``). A scalar ``v >= 0`` and the array
+        ``[[-v, -v], [v, v]]`` give the same result.
       b: ``(K,)`` norm coefficients, ``b >= 0`` (the MR-CBF margin's); zeros if None. Negative
         entries are raised to 0, a sound tightening of the row.
       mask: ``(K,)`` bool, rows with False are ignored whatever their values; all True if None.
@@ -628,9 +712,10 @@ def safety_filter(
         round. The result is the same (exact) either way; this sets the cost: O(k^3) per round
         plus O(K k) for the check of every row and the swap.
       max_rounds: static; rounds per phase before the loop gives up (``converged`` False).
-      norm_bound: static; ``"exact"`` keeps ``||u||``; ``"conservative"`` replaces it by the box
-        bound ``sqrt(2) v_max`` (rows become half-planes ``G_k u >= c_k + b_k sqrt(2) v_max``),
-        and ``feasible``/``violation`` refer to those half-planes.
+      norm_bound: static; ``"exact"`` keeps ``||u||``; ``"conservative"`` replaces it by its
+        largest value over the box, ``r = ||(max(|lo_0|, |hi_0|), max(|lo_1|, |hi_1|))||``
+        (``sqrt(2) v`` for a half-width ``v``; rows become half-planes
+        ``G_k u >= c_k + b_k r``), and ``feasible``/``violation`` refer to those half-planes.
       projection_steps: static; Newton steps of each single-row projection (candidate 3).
 
     Returns:
@@ -639,7 +724,9 @@ def safety_filter(
       violation over the box and ``feasible`` is False.
     """
     _check_static(working_set, norm_bound, projection_steps, max_rounds)
-    operands = (u_nom, G, c, v_max) + (() if b is None else (b,))
+    # (bounds given as a nested list or tuple take the other operands' dtype, as a Python float)
+    operands = ((u_nom, G, c) + (() if isinstance(box, list | tuple) else (box,))
+                + (() if b is None else (b,)))
     dtype = jnp.result_type(*operands, float)
     u_nom = jnp.asarray(u_nom, dtype)
     G = jnp.asarray(G, dtype)
@@ -652,14 +739,12 @@ def safety_filter(
             "safety_filter expects u_nom (2,), G (K, 2), c, b, mask (K,); got "
             f"u_nom {u_nom.shape}, G {G.shape}, c {c.shape}, b {b.shape}, mask {mask.shape}"
         )
-    v = jnp.maximum(jnp.asarray(v_max, dtype), 0.0)
-    if v.shape != ():
-        raise ValueError(f"v_max must be a scalar, got shape {v.shape}")
+    box = _as_box(box, dtype)
     rtol = 1e-10 if dtype == jnp.float64 else 1e-6
     b = jnp.maximum(b, 0.0)
 
     if norm_bound == "conservative":
-        c = c + b * (_SQRT2 * v)
+        c = c + b * box.max_norm()
         b = jnp.zeros_like(b)
     # Masked rows become the inert row 0 . u - 0 ||u|| >= -1 (their values never enter arithmetic).
     G_live = jnp.where(mask[:, None], G, 0.0)
@@ -672,17 +757,17 @@ def safety_filter(
                          jnp.zeros(1, dtype))))
     n_rows = rows.c.shape[0]
     k = n_rows if working_set is None else min(working_set, n_rows)
-    box = _normalise(*(jnp.asarray(g, dtype) for g in _BOX_G.T), -jnp.broadcast_to(v, (4,)),
-                     jnp.zeros((4,), dtype))
+    faces = _normalise(*(jnp.asarray(g, dtype) for g in _BOX_G.T), box.face_c(),
+                       jnp.zeros((4,), dtype))
 
     # The phases run on stop-gradient copies; the QP winner is then recomputed from its closed
     # form on the live rows, so derivatives are those of the winning closed form.
-    f_rows, f_box, f_u, f_v = jax.lax.stop_gradient((rows, box, u_nom, v))
-    u_box = jnp.clip(f_u, -f_v, f_v)
+    f_rows, f_faces, f_u, f_box = jax.lax.stop_gradient((rows, faces, u_nom, box))
+    u_box = f_box.clip(f_u)
     slack0 = _norm_slack(f_rows, u_box, rtol)[0]
     box_ok = jnp.all(slack0 >= 0)  # clip(u_nom) minimises over the box: then it is the optimum
     W0 = _top(-slack0, k)  # the rows most violated at clip(u_nom)
-    qp = _qp_phase(f_rows, f_box, f_u, f_v, W0, box_ok, rtol, projection_steps, max_rounds)
+    qp = _qp_phase(f_rows, f_faces, f_u, f_box, W0, box_ok, rtol, projection_steps, max_rounds)
     # A constant row (G = 0, b = 0) only floors the worst violation: any minimiser of the other
     # rows' worst violation minimises it too. The min-max phase sees it as a copy of the row most
     # violated at the QP phase's point (a constant would make the minimiser set a plateau, on
@@ -691,11 +776,11 @@ def safety_filter(
     raw0 = jnp.where(constant, -jnp.inf, -_norm_slack(f_rows, qp.u, rtol)[0] * f_rows.scale)
     W0_mm = _top(raw0, min(n_rows, k + MINMAX_EXTRA))
     mm_rows = _Rows(*(jnp.where(constant, _pick(x, W0_mm[0]), x) for x in f_rows))
-    mm = _minmax_phase(mm_rows, qp.u, f_v, W0_mm, qp.certified, rtol, max_rounds)
+    mm = _minmax_phase(mm_rows, qp.u, f_box, W0_mm, qp.certified, rtol, max_rounds)
 
     live = _take_rows(rows, qp.W)
-    u_qp = _qp_point(qp.group, qp.index, live, _with_box(live, box), u_nom, v, qp.mu)
-    u = jnp.where(box_ok, jnp.clip(u_nom, -v, v), jnp.where(qp.certified, u_qp, mm.u))
+    u_qp = _qp_point(qp.group, qp.index, live, _with_box(live, faces), u_nom, box, qp.mu)
+    u = jnp.where(box_ok, box.clip(u_nom), jnp.where(qp.certified, u_qp, mm.u))
 
     # Truthful flags: every unmasked row against the returned u.
     slack = constraint_slack(u, G_live, c_live, b_live)

@@ -102,7 +102,49 @@ def _live(inst):
 
 def _margins(inst):
     G, _, b = _live(inst)
-    return MARGIN * inst["v"] * (1.0 + np.linalg.norm(G, axis=1) + b)
+    return MARGIN * _box_scale(inst["v"]) * (1.0 + np.linalg.norm(G, axis=1) + b)
+
+
+# ---------------------------------------------------------------------------------------------
+# The input box: a half-width v (the box [-v, v]^2) or a (2, 2) array [lo, hi] of bounds.
+
+
+def _box_bounds(v):
+    """(lo (2,), hi (2,)) of a box argument, as the filter reads it (a negative half-width is
+    0; hi_i < lo_i pins the axis to lo_i)."""
+    v = np.asarray(v, float)
+    if v.shape == ():
+        v = max(float(v), 0.0)
+        return np.full(2, -v), np.full(2, v)
+    return v[0], np.maximum(v[1], v[0])
+
+
+def _box_scale(v):
+    """The largest |bound| of the box (v for a half-width v)."""
+    return float(np.max(np.abs(_box_bounds(v))))
+
+
+def _box_rows(v):
+    """The box as rows A u <= r (u_0 <= hi_0, -u_0 <= -lo_0, u_1 <= hi_1, -u_1 <= -lo_1)."""
+    lo, hi = _box_bounds(v)
+    return (np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]),
+            np.array([hi[0], -lo[0], hi[1], -lo[1]]))
+
+
+def _scaled_box(v, factor):
+    """The box grown (factor > 1) or shrunk (factor < 1): a half-width times factor, bounds
+    moved out (in) by (factor - 1) times the largest |bound| (in: at most to the centre)."""
+    if np.ndim(v) == 0:
+        return v * factor
+    lo, hi = _box_bounds(v)
+    shift = (factor - 1.0) * _box_scale(v)
+    half = np.maximum(0.5 * (hi - lo) + shift, 0.0)
+    return np.stack([0.5 * (lo + hi) - half, 0.5 * (lo + hi) + half])
+
+
+def _in_box(u, v, atol=0.0):
+    lo, hi = _box_bounds(v)
+    return bool(np.all(u >= lo - atol) and np.all(u <= hi + atol))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -110,14 +152,15 @@ def _margins(inst):
 
 
 def _qp(u_nom, G, c, v):
-    """Exact QP min ||u - u_nom||^2 s.t. G u >= c, |u_i| <= v by quadprog; None if infeasible."""
+    """Exact QP min ||u - u_nom||^2 s.t. G u >= c, u in the box v by quadprog; None if
+    infeasible."""
     zero = np.linalg.norm(G, axis=1) == 0
     if np.any(c[zero] > 0):
         return None
     G, c = G[~zero], c[~zero]
-    box = np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, -1.0], [0.0, 1.0]])
-    C = np.concatenate([G, box]).T
-    rhs = np.concatenate([c, -v * np.ones(4)])
+    box, box_rhs = _box_rows(v)
+    C = np.concatenate([G, -box]).T
+    rhs = np.concatenate([c, -box_rhs])
     try:
         return quadprog.solve_qp(np.eye(2), np.asarray(u_nom, float), C, rhs, 0)[0]
     except ValueError:  # "constraints are inconsistent, no solution"
@@ -125,7 +168,7 @@ def _qp(u_nom, G, c, v):
 
 
 def _socp(u_nom, G, c, b, v):
-    """SOCP min ||u - u_nom||^2 s.t. (G_k u - c_k, b_k u) in SOC, |u_i| <= v by clarabel.
+    """SOCP min ||u - u_nom||^2 s.t. (G_k u - c_k, b_k u) in SOC, u in the box v by clarabel.
 
     Returns (u, status) with u None unless solved.
     """
@@ -135,8 +178,9 @@ def _socp(u_nom, G, c, b, v):
         A.append(-G[k][None]), rhs.append([-c[k]])
     if np.any(~cone_rows):
         cones.append(clarabel.NonnegativeConeT(int(np.sum(~cone_rows))))
-    A.append(np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]))
-    rhs.append(v * np.ones(4))
+    box, box_rhs = _box_rows(v)
+    A.append(box)
+    rhs.append(box_rhs)
     cones.append(clarabel.NonnegativeConeT(4))
     for k in np.flatnonzero(cone_rows):  # s = (G u - c, b u) in SOC(3)
         A.append(np.concatenate([-G[k][None], -b[k] * np.eye(2)]))
@@ -181,7 +225,7 @@ def _compare_with_reference(instances, out, solve, infeasible):
     for n, inst in enumerate(instances):
         G, c, b = _live(inst)
         u, v, u_nom = out.u[n], inst["v"], inst["u_nom"]
-        assert np.all(np.abs(u) <= v)
+        assert _in_box(u, v)
         if out.feasible[n]:
             worst_slack = min(worst_slack, _slack(u, G, c, b).min())
         u_ref = solve(u_nom, G, c, b, v)
@@ -190,8 +234,8 @@ def _compare_with_reference(instances, out, solve, infeasible):
             worst_du = max(worst_du, np.linalg.norm(u - u_ref))
             worst_gap = max(worst_gap, np.sum((u - u_nom) ** 2) - np.sum((u_ref - u_nom) ** 2))
         delta = _margins(inst)
-        surely_feasible = solve(u_nom, G, c + delta, b, v * (1 - MARGIN)) is not None
-        surely_infeasible = infeasible(u_nom, G, c - delta, b, v * (1 + MARGIN))
+        surely_feasible = solve(u_nom, G, c + delta, b, _scaled_box(v, 1 - MARGIN)) is not None
+        surely_infeasible = infeasible(u_nom, G, c - delta, b, _scaled_box(v, 1 + MARGIN))
         n_robust += surely_feasible or surely_infeasible
         if (surely_feasible and not out.feasible[n]) or (surely_infeasible and out.feasible[n]):
             disagree.append(n)
@@ -278,7 +322,7 @@ def _check_contract(out, inst, rtol):
     """Finite outputs, box satisfied, ``feasible`` truthful, ``violation`` consistent."""
     u = np.asarray(out.u, np.float64)
     assert np.all(np.isfinite(u)) and np.isfinite(out.violation)
-    assert np.all(np.abs(u) <= np.float64(np.asarray(inst["v"], u.dtype)))
+    assert _in_box(u, np.asarray(np.asarray(inst["v"], u.dtype), np.float64))
     G, c, b = (np.asarray(x, np.float64) for x in _live(inst))
     slack = _slack(u, G, c, b)
     scale = 1 + np.abs(c) + (np.linalg.norm(G, axis=1) + b) * np.linalg.norm(u)
@@ -444,7 +488,7 @@ def _clustered_instances(rng, n, cone):
 
 
 def _minmax_reference(G, c, b, v):
-    """``min_{|u_i| <= v} max_k (c_k - G_k u + b_k ||u||)`` by clarabel on the epigraph
+    """``min_{u in the box v} max_k (c_k - G_k u + b_k ||u||)`` by clarabel on the epigraph
     ``(u, t)``: ``(G_k u - c_k + t, b_k u)`` in SOC(3) (a half-plane where b_k = 0)."""
     A, rhs, cones = [], [], []
     lin = b <= 0
@@ -452,8 +496,9 @@ def _minmax_reference(G, c, b, v):
         A.append(np.concatenate([-G[k], [-1.0]])[None]), rhs.append([-c[k]])
     if lin.any():
         cones.append(clarabel.NonnegativeConeT(int(lin.sum())))
-    A.append(np.array([[1.0, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]]))
-    rhs.append(v * np.ones(4))
+    box, box_rhs = _box_rows(v)
+    A.append(np.concatenate([box, np.zeros((4, 1))], 1))
+    rhs.append(box_rhs)
     cones.append(clarabel.NonnegativeConeT(4))
     for k in np.flatnonzero(~lin):
         A.append(np.concatenate([np.concatenate([-G[k], [-1.0]])[None],
@@ -548,7 +593,7 @@ def _padded(u_nom, G, c, v, b=None):
         c=np.concatenate([c, np.full(pad, 3e5)]),
         b=np.concatenate([b, np.full(pad, 1e5)]),
         mask=np.arange(K_SMALL) < K,
-        v=float(v),
+        v=np.asarray(v, float),
     )
 
 
@@ -681,8 +726,9 @@ def test_rejects_bad_arguments():
         safety_filter(u, G, c, 1.0, max_rounds=0)
     with pytest.raises(ValueError, match="expects"):
         safety_filter(u, jnp.zeros((2, 3)), c, 1.0)
-    with pytest.raises(ValueError, match="v_max"):
-        safety_filter(u, G, c, jnp.ones(2))
+    for box in (jnp.ones(2), jnp.ones((2, 3)), jnp.ones((3, 2, 2))):
+        with pytest.raises(ValueError, match="box"):
+            safety_filter(u, G, c, box)
 
 
 @settings(max_examples=200, deadline=None)
