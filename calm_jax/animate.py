@@ -1,7 +1,9 @@
 """Animated rollouts (``sim.animate=true``): ``rollout.gif`` of one run from its per-step
-records — the world, the true body (a disc of diameter d_robot) and its heading, the estimate
-with its error disc (radius eps), the route, the path so far, and the binding barrier with its
-MR-CBF margin, over time (matplotlib's animation writer with Pillow)."""
+records — the world, the true body (a disc of diameter d_robot) and its heading (the position's
+velocity; for a robot with a barrier point ahead of the body, the unicycle, the segment to that
+point), the estimate with its error disc (radius eps), the route, the path so far, and the
+binding barrier with its MR-CBF margin, over time (matplotlib's animation writer with
+Pillow)."""
 
 from __future__ import annotations
 
@@ -12,11 +14,13 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
+import jax  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
 
 from calm_jax.constants import D_ROBOT  # noqa: E402
+from calm_jax.dynamics import SINGLE_INTEGRATOR, Dynamics  # noqa: E402
 from calm_jax.plots import draw_world  # noqa: E402
 from calm_jax.world import World  # noqa: E402
 
@@ -43,13 +47,24 @@ def _binding(world: World, x: np.ndarray) -> tuple[int, float]:
     return k, float(h[k])
 
 
-def animate_rollout(world: World, rec: dict, dt: float, path,
-                    title: str = "") -> Path:
+def _heading(dyn: Dynamics, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+    """Per step: the segment from the body to the barrier point (when it is ahead of the body),
+    else the position's velocity under the applied input (1 s of it); (T, 2)."""
+    if dyn.barrier_offset:
+        return np.asarray(jax.vmap(lambda x: dyn.barrier_point(x) - dyn.position(x))(states))
+    return np.asarray(jax.vmap(lambda x, u: jax.jvp(
+        dyn.position, (x,), (dyn.drift(x) + dyn.input_matrix(x) @ u,))[1])(states, inputs))
+
+
+def animate_rollout(world: World, rec: dict, dt: float, path, title: str = "",
+                    dyn: Dynamics = SINGLE_INTEGRATOR) -> Path:
     """Write the GIF of one run's records ``rec`` (per-step arrays of ``rollout.record``:
-    x, x_hat, eps, u, margin, level, beta, v_max, alive, ...) in ``world`` to ``path``
-    atomically; -> path."""
-    x, x_hat = np.asarray(rec["x"]), np.asarray(rec["x_hat"])
-    eps, u = np.asarray(rec["eps"]), np.asarray(rec["u"])
+    x, x_hat, eps, u, margin, level, beta, v_max, alive, ...) of a robot with dynamics ``dyn``
+    in ``world`` to ``path`` atomically; -> path."""
+    states, u = np.asarray(rec["x"]), np.asarray(rec["u"])
+    head = _heading(dyn, states, u)
+    x, x_hat = states[:, :2], np.asarray(rec["x_hat"])[:, :2]  # positions
+    eps = np.asarray(rec["eps"])
     margin, level = np.asarray(rec["margin"]), np.asarray(rec["level"])
     beta, vmax = np.asarray(rec["beta"]), np.asarray(rec["v_max"])
     steps = frame_steps(np.asarray(rec["alive"]))
@@ -82,7 +97,7 @@ def animate_rollout(world: World, rec: dict, dt: float, path,
         err.center, err.radius = tuple(x_hat[t]), float(eps[t])
         est.set_data([x_hat[t, 0]], [x_hat[t, 1]])
         heading.set_offsets([p])
-        heading.set_UVC([u[t, 0]], [u[t, 1]])  # heading: the applied velocity (1 s of it)
+        heading.set_UVC([head[t, 0]], [head[t, 1]])
         k, h = _binding(world, p)
         bind.set_data([p[0], centers[k, 0]], [p[1], centers[k, 1]])
         text.set_text(f"t = {t * dt:6.2f} s   level {int(level[t])}  beta {float(beta[t]):5.1f}"

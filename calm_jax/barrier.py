@@ -1,8 +1,10 @@
 """Barrier functions of circular obstacles and their Lie derivatives along the dynamics.
 
-h is a function of the robot's position (:meth:`calm_jax.dynamics.Dynamics.position`); its Lie
-derivatives along x' = f(x) + g(x) u are taken by autodiff (JVP / VJP), so a user-defined
-barrier or robot works unchanged.
+The CBF B of an obstacle is built by the dynamics from the circle barrier of its barrier point
+(:meth:`calm_jax.dynamics.Dynamics.cbf`: B = h for the single integrator and the unicycle's
+look-ahead point, a high-order CBF for the double integrator); its Lie derivatives along
+x' = f(x) + g(x) u are taken by autodiff (JVP / VJP), so a user-defined barrier or robot works
+unchanged. Collisions are counted on the body's clearance (:func:`clearances`), not on B.
 """
 
 from __future__ import annotations
@@ -35,14 +37,18 @@ def lie_derivatives(h_fn, x, dyn: Dynamics):
 
 
 def obstacle_barrier(dyn: Dynamics, center, radius):
-    """The barrier of one obstacle as a function of the state, h(position(x))."""
-    return lambda x: circle_barrier(dyn.position(x), center, radius)
+    """The CBF B(x) the filter enforces for one obstacle (:meth:`Dynamics.cbf`): built on the
+    circle barrier of the dynamics' barrier point, its radius inflated by the point's offset
+    from the body (so B >= 0 keeps the body clear)."""
+    if dyn.barrier_offset:
+        radius = radius + dyn.barrier_offset
+    return dyn.cbf(lambda q: circle_barrier(q, center, radius))
 
 
 def barrier_terms(x, world: World, dyn: Dynamics):
-    """Per-obstacle (h, L_f h, L_g h) at the state x: shapes (K,), (K,), (K, m).
+    """Per-obstacle (B, L_f B, L_g B) at the state x: shapes (K,), (K,), (K, m).
 
-    Padded obstacles get h = 1e6 and zero derivatives, so they never bind.
+    Padded obstacles get B = 1e6 and zero derivatives, so they never bind.
     """
     h, lfh, lgh = jax.vmap(
         lambda c, r: lie_derivatives(obstacle_barrier(dyn, c, r), x, dyn)
@@ -50,3 +56,11 @@ def barrier_terms(x, world: World, dyn: Dynamics):
     m = world.obstacle_mask
     return (jnp.where(m, h, _MASKED_H), jnp.where(m, lfh, 0.0),
             jnp.where(m[:, None], lgh, 0.0))
+
+
+def clearances(x, world: World, dyn: Dynamics):
+    """The body's true clearance h(position(x)) of every obstacle (collisions, openings, the
+    safety counters); (K,), 1e6 for padded obstacles. For the single integrator it is B."""
+    p = dyn.position(x)
+    h = jax.vmap(lambda c, r: circle_barrier(p, c, r))(world.centers, world.radii)
+    return jnp.where(world.obstacle_mask, h, _MASKED_H)

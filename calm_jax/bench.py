@@ -7,6 +7,7 @@ repeats after ``block_until_ready``. Peak memory is the process's peak resident 
 from __future__ import annotations
 
 import argparse
+import itertools
 import platform
 import statistics
 import sys
@@ -35,10 +36,12 @@ def _timed(fn, *args, repeats: int):
     return statistics.median(times)
 
 
-def bench_rollout(world: str, robot: str, batch: int, steps: int, repeats: int) -> dict:
-    """Robot-steps per second of one robot variant in one world at one batch size."""
+def bench_rollout(world: str, robot: str, batch: int, steps: int, repeats: int,
+                  dynamics: str = "single_integrator") -> dict:
+    """Robot-steps per second of one robot variant and dynamics in one world at one batch
+    size."""
     cfg = C.replace(C.Config(), **{"world.name": world, "robot.name": robot,
-                                   "sim.horizon": steps * 0.02})
+                                   "dynamics.name": dynamics, "sim.horizon": steps * 0.02})
     g = sweep.seed_group(cfg, batch)
     params = stack_params(g.params)
     fn = batch_rollout(g.static)
@@ -46,7 +49,8 @@ def bench_rollout(world: str, robot: str, batch: int, steps: int, repeats: int) 
     compiled = fn.lower(g.worlds, g.tables, params).compile()
     compile_s = time.perf_counter() - t0
     run_s = _timed(compiled, g.worlds, g.tables, params, repeats=repeats)
-    return {"world": world, "robot": robot, "batch": batch, "steps": g.static.n_steps,
+    return {"world": world, "robot": robot, "dynamics": dynamics, "batch": batch,
+            "steps": g.static.n_steps,
             "compile_s": compile_s, "run_s": run_s,
             "robot_steps_per_s": batch * g.static.n_steps / run_s,
             "peak_rss_mib": peak_rss_mib()}
@@ -162,6 +166,8 @@ def main(argv=None) -> None:
     ap.add_argument("--batches", default="1,64,1024,8192")
     ap.add_argument("--robots", default="r0,r1,r2")
     ap.add_argument("--worlds", default="gap")
+    ap.add_argument("--dynamics", default="single_integrator",
+                    help="comma-separated dynamics names (conf/dynamics/)")
     ap.add_argument("--steps", type=int, default=250, help="horizon in steps per run")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--filter-k", default="2,8,30", help="K values for the filter-alone mode")
@@ -187,16 +193,16 @@ def main(argv=None) -> None:
             print(f"{name:<10}{t['cells']:>9}{t['obstacles']:>4}{t['first_s']:>9.2f}"
                   f"{t['warm_s']:>8.2f}{t['table_mib']:>8.1f}{t['peak_rss_mib']:>10.0f}",
                   flush=True)
-    print(f"{'world':<10}{'robot':<6}{'batch':>7}{'compile s':>11}{'run s':>9}"
+    print(f"{'dynamics':<19}{'world':<10}{'robot':<6}{'batch':>7}{'compile s':>11}{'run s':>9}"
           f"{'M steps/s':>11}{'peak MiB':>10}")
-    for world in a.worlds.split(","):
-        for robot in a.robots.split(","):
-            for batch in (int(b) for b in a.batches.split(",")):
-                r = bench_rollout(world, robot, batch, a.steps, a.repeats)
-                rows.append(r)
-                print(f"{world:<10}{robot:<6}{batch:>7}{r['compile_s']:>11.2f}"
-                      f"{r['run_s']:>9.3f}{r['robot_steps_per_s'] / 1e6:>11.3f}"
-                      f"{r['peak_rss_mib']:>10.0f}", flush=True)
+    for dyn, world, robot in itertools.product(a.dynamics.split(","), a.worlds.split(","),
+                                               a.robots.split(",")):
+        for batch in (int(b) for b in a.batches.split(",")):
+            r = bench_rollout(world, robot, batch, a.steps, a.repeats, dyn)
+            rows.append(r)
+            print(f"{dyn:<19}{world:<10}{robot:<6}{batch:>7}{r['compile_s']:>11.2f}"
+                  f"{r['run_s']:>9.3f}{r['robot_steps_per_s'] / 1e6:>11.3f}"
+                  f"{r['peak_rss_mib']:>10.0f}", flush=True)
     if a.filter_k:
         print(f"\nfilter alone, batch {a.filter_batch}, working set 4:")
         print(f"{'K':>4}{'b=0 M solves/s':>16}{'b>0 M solves/s':>16}")

@@ -17,6 +17,7 @@ from omegaconf import DictConfig
 
 from calm_jax import config as C
 from calm_jax import handoff, job_metrics, results, runtime, study, sweep
+from calm_jax.dynamics import make_dynamics
 
 log = logging.getLogger("calm_jax")
 
@@ -61,7 +62,8 @@ def _animate(cfg: C.Config, res, out: Path) -> None:
         name = "rollout.gif" if cfg.seeds == 1 else f"rollout_seed{seed}.gif"
         path = animate.animate_rollout(res.world, rec, cfg.sim.dt, out / name,
                                        title=f"{cfg.world.name} / {cfg.robot.name.upper()} / "
-                                             f"seed {seed}")
+                                             f"{cfg.dynamics.name} / seed {seed}",
+                                       dyn=make_dynamics(cfg.dynamics))
         log.info("animation -> %s", path)
 
 

@@ -1,17 +1,21 @@
-"""Lipschitz constants of m in {L_f h, L_g h, h} per obstacle (alpha o h = gamma h scales the
-third by gamma at run time).
+"""Lipschitz constants of m in {L_f B, L_g B, B} per obstacle, with respect to the full state
+(alpha o B = gamma B scales the third by gamma at run time). B is the CBF the filter enforces
+(:func:`calm_jax.barrier.obstacle_barrier`; B = h for the single integrator).
 
 * :func:`global_constants`: one constant per obstacle and quantity over the safe part of the
   workspace (R0, R1), from pairs sampled with vmap.
 * :func:`build_tables`: per-cell sorted slope sets (eq. 10) so that the percentile (eq. 11) can be
-  read at ANY beta at run time (beta is data).
+  read at ANY beta at run time (beta is data). Cells are over the position; a pair's other
+  coordinates (heading, velocity) are drawn over the box the dynamics covers
+  (:meth:`calm_jax.dynamics.Dynamics.table_states`).
 * :func:`envelope`: the runtime envelope (eq. 12-13) over the cells meeting the box that covers
   B(x_hat, eps) and the two-step reachable set, as a static-size window with a mask.
 
 Sampled pairs give a LOWER estimate of a Lipschitz constant. With ``certified=True`` (default)
 the largest order statistic of every slope set (beta = 100) and the global constants are raised
-to the exact supremum of ||Dm|| over cell-or-workspace intersected with the safe set, known in
-closed form for circular barriers: L(L_f h) = 0, L(h) = 1, L(L_g h) = 1 / max(R_k, dist(c_k, cell)).
+to an upper bound of ||Dm|| over cell-or-workspace intersected with the safe set
+(:meth:`calm_jax.dynamics.Dynamics.lipschitz_sup`; exact for the single integrator's circular
+barriers: L(L_f h) = 0, L(h) = 1, L(L_g h) = 1 / max(R_k, dist(c_k, cell))).
 """
 
 from __future__ import annotations
@@ -28,14 +32,15 @@ from calm_jax.dynamics import SINGLE_INTEGRATOR, Dynamics
 from calm_jax.tree import pytree_dataclass
 from calm_jax.world import World
 
-N_QUANTITIES = 3  # L_f h, L_g h, h (alpha o h = gamma * h)
+N_QUANTITIES = 3  # L_f B, L_g B, B (alpha o B = gamma * B), per error block
 
 
 @pytree_dataclass
 class LipschitzTables:
     """Per-world Lipschitz data.
 
-    global_L (K, 3): global constants (R0, R1). slopes (nx, ny, K, 3, N): per-cell slope sets
+    global_L (K, 3J): global constants (R0, R1), per error block j (block-major: L_f B, L_g B,
+    B of block 0, then block 1, ...). slopes (nx, ny, K, 3J, N): per-cell slope sets
     sorted ascending along the last axis (R2). origin (2,), cell (): the grid's lower corner
     and cell size.
     """
@@ -54,27 +59,50 @@ def _project_safe(z, center, radius_b):
     return jnp.stack([center[0] + dx * grow, center[1] + dy * grow])
 
 
-def pair_slopes(z1, z2, center, radius, radius_b, dyn: Dynamics = SINGLE_INTEGRATOR):
-    """Finite-difference slopes (eq. 10) of m = (L_f h, L_g h, h) between two positions of the
-    safe set (both projected onto it first), for the robot at rest there
-    (``dyn.initial_state``: the whole state of a single integrator); -> (3,)."""
-    z1 = _project_safe(z1, center, radius_b)
-    z2 = _project_safe(z2, center, radius_b)
+def _state_distance(x1, x2):
+    d = x1 - x2
+    return norm2(d[0], d[1]) if d.shape[0] == 2 else safe_norm(d)
+
+
+def pair_slopes(pairs, center, radius, radius_b, dyn: Dynamics = SINGLE_INTEGRATOR):
+    """Finite-difference slopes (eq. 10) of m = (L_f B, L_g B, B) for each error block's pair
+    of states (``pairs``: J tuples ((n,), (n,)) differing in that block,
+    :meth:`Dynamics.table_states`), each state first moved (translated) so that its barrier
+    point lies in the safe set ||q - c|| >= radius_b + dyn.barrier_offset; -> (3 J,)
+    block-major. For the single integrator the one pair is two positions."""
+    rb = radius_b + dyn.barrier_offset if dyn.barrier_offset else radius_b
     h_fn = obstacle_barrier(dyn, center, radius)
-    (h1, f1, g1), (h2, f2, g2) = (
-        lie_derivatives(h_fn, dyn.initial_state(z), dyn) for z in (z1, z2))
-    dx, dy = z1[0] - z2[0], z1[1] - z2[1]
-    dist = norm2(dx, dy)
-    gx, gy = g1[0] - g2[0], g1[1] - g2[1]
-    diff = jnp.stack([jnp.abs(f1 - f2), norm2(gx, gy), jnp.abs(h1 - h2)])
-    return jnp.where(dist > 1e-9, diff / jnp.maximum(dist, 1e-9), 0.0)
+
+    def project(x):
+        q = dyn.barrier_point(x)
+        if not dyn.barrier_offset:  # the barrier point is the position
+            return dyn.with_position(x, _project_safe(q, center, rb))
+        return dyn.with_position(x, dyn.position(x) + (_project_safe(q, center, rb) - q))
+
+    def slopes(x1, x2):
+        x1, x2 = project(x1), project(x2)
+        (h1, f1, g1), (h2, f2, g2) = (lie_derivatives(h_fn, x, dyn) for x in (x1, x2))
+        dist = _state_distance(x1, x2)
+        gx, gy = g1[0] - g2[0], g1[1] - g2[1]
+        diff = jnp.stack([jnp.abs(f1 - f2), norm2(gx, gy), jnp.abs(h1 - h2)])
+        return jnp.where(dist > 1e-9, diff / jnp.maximum(dist, 1e-9), 0.0)
+
+    return jnp.concatenate([slopes(x1, x2) for x1, x2 in pairs])
 
 
-def _analytic_sup(dist_to_center, radius_b):
-    """Exact sup of ||Dm|| for a circular barrier over points at distance >= dist; -> (3,)."""
-    return jnp.stack([jnp.zeros_like(dist_to_center),
-                      1.0 / jnp.maximum(dist_to_center, radius_b),
-                      jnp.ones_like(dist_to_center)])
+def _analytic_sup(dist_to_point, radius_b, dyn: Dynamics):
+    """Sup of ||Dm|| over covered states whose position is at least ``dist_to_point`` from
+    the centre (their barrier point: that less the offset, and never inside radius_b +
+    offset); -> (3,)."""
+    if dyn.barrier_offset:
+        return dyn.lipschitz_sup(jnp.maximum(dist_to_point - dyn.barrier_offset,
+                                             radius_b + dyn.barrier_offset))
+    return dyn.lipschitz_sup(jnp.maximum(dist_to_point, radius_b))
+
+
+def _extra_uniforms(key, shape, dyn: Dynamics):
+    """Uniforms for the pairs' non-position coordinates, (*shape, 2, n - 2)."""
+    return jax.random.uniform(key, shape + (2, dyn.state_dim - 2))
 
 
 RANK_SORT_MAX = 32
@@ -99,7 +127,7 @@ def _sort_rows(s):
 
 def global_constants(key, world: World, n_pairs: int = 20000, *, certified: bool = True,
                      dyn: Dynamics = SINGLE_INTEGRATOR):
-    """Global constants over the safe workspace (R0, R1); -> (K, 3).
+    """Global constants over the safe workspace (R0, R1); -> (K, 3J).
 
     Pairs: z1 uniform in the workspace, z2 = z1 + a short random step (<= 0.25 m), both
     projected onto each obstacle's safe set; the constant is the largest slope (vmap over pairs).
@@ -107,15 +135,17 @@ def global_constants(key, world: World, n_pairs: int = 20000, *, certified: bool
     k1, k2 = jax.random.split(key)
     z1 = jax.random.uniform(k1, (n_pairs, 2), minval=world.lo, maxval=world.hi)
     z2 = z1 + jax.random.uniform(k2, (n_pairs, 2), minval=-0.25, maxval=0.25)
+    w = _extra_uniforms(jax.random.fold_in(key, 1), (n_pairs,), dyn).astype(z1.dtype)
+    pairs = jax.vmap(lambda a, b, wi: dyn.table_states(a, b, wi, 0.25))(z1, z2, w)
     radius_b = world.barrier_radii
 
     def per_obstacle(c, r, rb):
-        s = jax.vmap(lambda a, b: pair_slopes(a, b, c, r, rb, dyn))(z1, z2)
+        s = jax.vmap(lambda pr: pair_slopes(pr, c, r, rb, dyn))(pairs)
         return jnp.max(s, axis=0)
 
     L = jax.vmap(per_obstacle)(world.centers, world.radii, radius_b)
     if certified:
-        L = jnp.maximum(L, _analytic_sup(radius_b, radius_b).T)
+        L = jnp.maximum(L, _analytic_sup(radius_b, radius_b, dyn).T)
     return jnp.where(world.obstacle_mask[:, None], L, 0.0)
 
 
@@ -154,19 +184,22 @@ def build_tables_on_grid(key, world: World, cell, *, nx: int, ny: int, n_pairs: 
     corners = world.lo[None, None] + cell * cell_index  # (nx, ny, 2)
     u = jax.random.uniform(kp, (nx, ny, n_pairs, 2, 2), dtype=world.lo.dtype)
     pts = corners[:, :, None, None, :] + cell * u  # (nx, ny, N, 2 points, 2)
+    w = _extra_uniforms(jax.random.fold_in(kp, 1), (nx, ny, n_pairs), dyn).astype(u.dtype)
+    pairs = jax.vmap(jax.vmap(jax.vmap(
+        lambda q, wi: dyn.table_states(q[0], q[1], wi, cell))))(pts, w)
     radius_b = world.barrier_radii
 
     def cell_obstacle(p, corner, c, r, rb):
-        s = _sort_rows(jax.vmap(lambda q: pair_slopes(q[0], q[1], c, r, rb, dyn), out_axes=1)(p))
+        s = _sort_rows(jax.vmap(lambda pr: pair_slopes(pr, c, r, rb, dyn), out_axes=1)(p))
         if certified:
             nearest = jnp.clip(c, corner, corner + cell)
-            sup = _analytic_sup(safe_norm(c - nearest), rb)
+            sup = _analytic_sup(safe_norm(c - nearest), rb, dyn)
             s = s.at[:, -1].set(jnp.maximum(s[:, -1], sup))
         return s
 
     per_cell = jax.vmap(jax.vmap(cell_obstacle, (None, None, 0, 0, 0)), (0, 0, None, None, None))
     per_grid = jax.vmap(per_cell, (0, 0, None, None, None))
-    slopes = per_grid(pts, corners, world.centers, world.radii, radius_b)
+    slopes = per_grid(pairs, corners, world.centers, world.radii, radius_b)
     slopes = jnp.where(world.obstacle_mask[None, None, :, None, None], slopes, 0.0)
     return LipschitzTables(
         global_L=global_constants(kg, world, n_global_pairs, certified=certified, dyn=dyn),
@@ -194,7 +227,7 @@ def active_window(origin, cell, n_cells, x_hat, half_width, window: int):
 
 
 def envelope(tables: LipschitzTables, world_index, x_hat, half_width, beta, window: int):
-    """Runtime envelope L~_m(beta, t) (eq. 13) per obstacle; -> ((K, 3), covered ()).
+    """Runtime envelope L~_m(beta, t) (eq. 13) per obstacle; -> ((K, 3J), covered ()).
 
     ``tables`` are stacked over worlds (leading axis); ``world_index`` () picks one by a
     dynamic slice, so a batch over worlds never copies a table. The beta-percentile of each
@@ -213,7 +246,7 @@ def envelope(tables: LipschitzTables, world_index, x_hat, half_width, beta, wind
     zero = jnp.zeros((), jnp.int32)
     sl = jax.lax.dynamic_slice(
         tables.slopes, (jnp.asarray(world_index, jnp.int32), start[0], start[1], zero, zero, i0),
-        (1, window, window, k, N_QUANTITIES, min(2, n_pairs)))[0]
+        (1, window, window, k, tables.slopes.shape[4], min(2, n_pairs)))[0]
     pct = sl[..., 0] + frac * (sl[..., -1] - sl[..., 0])  # (W, W, K, 3)
     env = jnp.max(jnp.where(mask[:, :, None, None], pct, 0.0), axis=(0, 1))
     return env, covered

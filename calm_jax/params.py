@@ -72,7 +72,7 @@ def static_for(cfg: C.Config, window: int = 0) -> Static:
         window=window, deadlock_steps=int(round(sim.deadlock_time / sim.dt)),
         deadlock_progress=float(sim.deadlock_progress),
         goal_tolerance=float(sim.goal_tolerance), record=bool(sim.record or sim.animate),
-        dynamics=make_dynamics(cfg.dynamics.name))
+        dynamics=make_dynamics(cfg.dynamics))
 
 
 def group_key(cfg: C.Config) -> tuple:
@@ -83,10 +83,11 @@ def group_key(cfg: C.Config) -> tuple:
 
 
 def half_width(cfg: C.Config) -> float:
-    """Largest half-width of the active-cell box (eq. 12): eps_max * eps_scale + 2 dt v_max."""
-    pe = cfg.perception
+    """Largest half-width of the active-cell box (eq. 12): eps_max * eps_scale + 2 dt times the
+    position's speed bound per axis (v_max for the single integrator)."""
+    pe, dyn = cfg.perception, make_dynamics(cfg.dynamics)
     return (pe.confidence * pe.sigma_max * cfg.robot.eps_scale
-            + 2 * cfg.sim.dt * max(C.level_speeds(cfg.supervisor)))
+            + 2 * cfg.sim.dt * dyn.position_rate(max(C.level_speeds(cfg.supervisor))))
 
 
 def window_for(cfgs: list[C.Config], cell: float) -> int:

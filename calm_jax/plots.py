@@ -62,16 +62,20 @@ def draw_world(ax, world: World, perc: Perception | None, *, field=True):
     ax.set_ylabel("y [m]")
 
 
-def fig_worlds(worlds: dict[str, World], perc: Perception, path, trajectories=None):
+def fig_worlds(worlds: dict[str, World], perc: Perception, path, trajectories=None,
+               colors=None, title=""):
     """Figure 9: each world with its noise field; optional true trajectories per world and
-    robot, ``trajectories[world][robot] = (T, 2)``."""
+    robot, ``trajectories[world][label] = (T, 2)``, coloured by ``colors[label]`` (default:
+    :data:`ROBOT_COLORS`)."""
+    colors = ROBOT_COLORS if colors is None else colors
     fig, axes = plt.subplots(len(worlds), 1, figsize=(11, 4.2 * len(worlds)))
     for ax, (name, w) in zip(np.atleast_1d(axes), worlds.items(), strict=True):
         draw_world(ax, w, perc)
-        for robot, xy in (trajectories or {}).get(name, {}).items():
-            ax.plot(xy[:, 0], xy[:, 1], "-", lw=1.2, color=ROBOT_COLORS.get(robot, "k"),
-                    zorder=5, label=f"{robot.upper()} (true path)")
-        ax.set_title(f"{name} world")
+        for label, xy in (trajectories or {}).get(name, {}).items():
+            ax.plot(xy[:, 0], xy[:, 1], "-", lw=1.2, color=colors.get(label, "k"),
+                    zorder=5, label=f"{label.upper() if label in ROBOT_COLORS else label} "
+                                    "(true path)")
+        ax.set_title(f"{name} world{title}")
         ax.legend(loc="upper left", fontsize=7, ncol=4)
     return save(fig, path)
 

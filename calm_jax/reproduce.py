@@ -1,7 +1,7 @@
-"""``calm-jax-reproduce --out DIR``: the paper's experiments E1-E3 in one batched call, with
-Tables I-VIII (Markdown and CSV), Figures 9-12 (PNG) and ``report.md`` beside the paper's
-numbers. Jobs are composed from ``conf/experiment/e*.yaml`` exactly as ``calm-jax -m
-+experiment=eN`` would compose them.
+"""``calm-jax-reproduce --out DIR``: the paper's experiments E1-E3 and E4 (the robots: each
+dynamics under R0/R1/R2) in one batched call, with Tables I-VIII and E4 (Markdown and CSV),
+Figures 9-13 (PNG) and ``report.md`` beside the paper's numbers. Jobs are composed from
+``conf/experiment/e*.yaml`` exactly as ``calm-jax -m +experiment=eN`` would compose them.
 """
 
 from __future__ import annotations
@@ -20,7 +20,9 @@ from calm_jax.perception import Perception
 from calm_jax.results import check_output_dir, write_atomic, write_json
 from calm_jax.world import build_world
 
-EXPERIMENTS = ("e1", "e2", "e3")
+EXPERIMENTS = ("e1", "e2", "e3", "e4")
+DYNAMICS_COLORS = {"single_integrator": "tab:green", "unicycle": "tab:purple",
+                   "double_integrator": "tab:brown"}
 E2_PARAMS = (("T", "II"), ("T_hold", "III"), ("eta_rel", "IV"), ("eta_up", "V"),
              ("h_rel", "VI"), ("h_up", "VII"))
 
@@ -159,6 +161,26 @@ def table_e3(out, e3):
                        "Table VIII - E3: effect of sigma_max (R2, Gap, seed 0)")
 
 
+def table_e4(out, e4) -> str:
+    """E4: one row per dynamics and robot; per world the mean c_eff, goals and collisions (of
+    3 seeds), mean time to goal and % CBF active."""
+    rows = []
+    for dyn in DYNAMICS_COLORS:
+        for r in ("r0", "r1", "r2"):
+            row = [dyn, r.upper()]
+            for w in ("gap", "cluttered"):
+                ms = [m for (d, ww, rr, _), m in e4.items() if (d, ww, rr) == (dyn, w, r)]
+                row += [_mean([m["c_eff"] for m in ms]), sum(bool(m["reached_goal"]) for m in ms),
+                        sum(bool(m["collided"]) for m in ms), _mean([m["t_goal"] for m in ms]),
+                        _mean([100 * m["cbf_active_frac"] for m in ms])]
+            rows.append(row)
+    header = ["dynamics", "robot"] + [f"{w} {k}" for w in ("gap", "cluttered") for k in (
+        "c_eff [m]", "goal (of 3)", "collisions", "t_goal [s]", "% CBF")]
+    return write_table(out, "table_e4_robots", header, rows,
+                       "Table E4 - robots: each dynamics under R0/R1/R2 (3 seeds, paper "
+                       "defaults; t_goal over the runs that reached the goal)")
+
+
 def _e2_cell(overrides: list[str], cfg: C.Config) -> tuple[str, float]:
     """(parameter, value) of an E2 job: one-at-a-time, so its single override names the
     supervisor parameter it varies."""
@@ -284,7 +306,8 @@ def main(argv=None) -> None:
         m = res.metrics if res.error is None else {"error": "; ".join(res.error.problems)}
         readings.setdefault(reading, []).append((e, ov, cfg, m))
     results = results[:len(jobs)]
-    e1, e2, e3, recs, e3_recs, all_metrics = {}, {}, {}, {}, {}, []
+    e1, e2, e3, e4, recs, e3_recs, all_metrics = {}, {}, {}, {}, {}, {}, []
+    e4_paths: dict = {}
     for (e, ov, raw), res in zip(jobs, results, strict=True):
         cfg = C.to_config(raw)
         m = res.metrics if res.error is None else {"error": "; ".join(res.error.problems)}
@@ -295,6 +318,11 @@ def main(argv=None) -> None:
                 recs[(cfg.world.name, cfg.robot.name)] = res.records
         elif e == "e2":
             e2[_e2_cell(ov, cfg)] = m
+        elif e == "e4" and res.error is None:
+            e4[(cfg.dynamics.name, cfg.world.name, cfg.robot.name, cfg.seed)] = m
+            if cfg.seed == 0 and cfg.robot.name == "r2":
+                e4_paths.setdefault(cfg.world.name, {})[cfg.dynamics.name] = np.asarray(
+                    res.records["x"])[np.asarray(res.records["alive"])][:, :2]
         elif e == "e3" and res.error is None:
             e3[cfg.perception.sigma_max] = m
             e3_recs[cfg.perception.sigma_max] = res.records
@@ -308,12 +336,14 @@ def main(argv=None) -> None:
     perc = Perception(*(np.float64(v) for v in (pe.sigma_min, pe.sigma_max, pe.s_max,
                                                  pe.confidence, pe.noise_trunc)))
     tables = [table_e1(out, e1), *tables_e2(out, e2), table_e3(out, e3),
-              table_readings(out, readings)]
+              table_readings(out, readings), table_e4(out, e4)]
     figs = figures(out, recs, e3_recs, worlds, perc)
+    figs.append(plots.fig_worlds(worlds, perc, out / "fig13_robots.png", e4_paths,
+                                 DYNAMICS_COLORS, " - E4: R2's true path per dynamics (seed 0)"))
     total = time.perf_counter() - t0
     counts = ", ".join(f"{e}: {sum(j[0] == e for j in jobs)}" for e in EXPERIMENTS)
     counts += f", E2 readings: {len(rjobs)}"
-    report = ["# calm-jax reproduction of CALM-CBF (E1-E3)", "",
+    report = ["# calm-jax reproduction of CALM-CBF (E1-E3) and the robots (E4)", "",
               f"{len(jobs)} jobs ({counts}) in one batched call: {compiles} compilation(s), "
               f"{run_s:.1f} s for the runs, "
               f"{total:.1f} s in all. Paper values are shown beside ours; see README "

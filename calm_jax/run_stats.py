@@ -11,7 +11,7 @@ import jax.numpy as jnp
 from calm_jax import status as S
 from calm_jax import tree
 from calm_jax._math import safe_norm
-from calm_jax.barrier import barrier_terms
+from calm_jax.barrier import clearances
 from calm_jax.certificate import failed_bits
 from calm_jax.metrics import closest_pair, closest_pair_opening, effective_clearance, min_opening
 from calm_jax.params import RunParams, Static
@@ -94,7 +94,8 @@ def update(r: RunStats, tr: Transition, world: World, st: Static) -> RunStats:
         | _int(~tr.finite) * S.NONFINITE | _int(~ctl.covered) * S.UNCOVERED
         | _int(ctl.beta < 100.0) * S.PERCENTILE, 0)
     x = tr.before.x
-    dist = safe_norm(dyn.position(x) - dyn.position(ctl.x_hat))
+    dist = safe_norm(dyn.position(x) - dyn.position(ctl.x_hat))  # (other sensors: bounded
+    # by construction, calm_jax.perception.bounded_noise)
     # P1 up to the rounding of the positions themselves (an error truncated exactly at eps
     # must not count as a violation in float32)
     p1_tol = 8 * jnp.finfo(dist.dtype).eps * (1.0 + jnp.max(jnp.abs(x)))
@@ -126,7 +127,7 @@ def finish_frozen(r: RunStats, s: SimState, world: World, st: Static) -> RunStat
     """Add the surrogate increments of the steps a run stopped early would still have taken
     (its state is frozen, so every remaining step adds the same)."""
     left = jnp.maximum(st.n_steps - s.t, 0) * st.dt
-    h = barrier_terms(s.x, world, st.dynamics)[0]
+    h = clearances(s.x, world, st.dynamics)
     p = st.dynamics.position(s.x)
     return r.replace(
         soft_time=r.soft_time + left * soft_time_rate(route_progress(p, world.route), world),
@@ -151,7 +152,7 @@ def metrics(r: RunStats, s: SimState, world: World, p: RunParams, st: Static) ->
     """Per-run metrics (DESIGN §5 keys) from the final statistics and state; array-valued."""
     dyn = st.dynamics
     reached = (r.status & S.REACHED) > 0
-    h_all = barrier_terms(s.x, world, dyn)[0]
+    h_all = clearances(s.x, world, dyn)
     i, j = closest_pair(h_all, world)
     at = dyn.position(jnp.where((r.status & S.DEADLOCK) > 0, r.stuck, s.x))
     w_stuck = min_opening(at, world.centers[i], world.radii[i], world.centers[j], world.radii[j])

@@ -11,15 +11,15 @@ import jax.numpy as jnp
 from calm_jax import supervisor as sup
 from calm_jax import tree
 from calm_jax._math import safe_norm, value_at_min
-from calm_jax.barrier import barrier_terms
+from calm_jax.barrier import barrier_terms, clearances
 from calm_jax.constants import R0, R2
 from calm_jax.filter import safety_filter
 from calm_jax.lipschitz import LipschitzTables, envelope
 from calm_jax.margin import constraint_rows, margin_coefficients, robust_barrier, safety_margin
-from calm_jax.nominal import nominal_control
+from calm_jax.nominal import LOOKAHEAD, nominal_control
 from calm_jax.params import RunParams, Static
 from calm_jax.perception import eps_hat, estimate
-from calm_jax.route import route_progress
+from calm_jax.route import route_point, route_progress
 from calm_jax.world import World
 
 
@@ -88,11 +88,13 @@ class Transition:
 
 
 def init_state(world: World, p: RunParams, st: Static, done) -> SimState:
-    """The state at the world's start, top supervisor level; ``done`` () bool starts it
-    frozen (a run whose parameters are not finite)."""
+    """The state at rest at the world's start, facing along the route, top supervisor level;
+    ``done`` () bool starts it frozen (a run whose parameters are not finite)."""
     dt = world.start.dtype
     i0 = jnp.zeros((), jnp.int32)
-    return SimState(t=i0, x=st.dynamics.initial_state(world.start),
+    toward = route_point(jnp.asarray(LOOKAHEAD, dt), world.route) - world.start
+    x0 = st.dynamics.initial_state(world.start, jnp.arctan2(toward[1], toward[0]))
+    return SimState(t=i0, x=x0,
                     sup=sup.init_state(p.supervisor, dt), done=done,
                     s_best=jnp.zeros((), dt), t_best=i0)
 
@@ -105,22 +107,24 @@ def control(key, x, level, world: World, tables: LipschitzTables, p: RunParams,
     dyn = st.dynamics
     perc = p.perception
     p_hat, sigma_true = estimate(key, dyn.position(x), world, perc)
-    x_hat = dyn.with_position(x, p_hat)
+    x_hat = dyn.estimate(jax.random.fold_in(key, 1), x, p_hat)
     e_hat = eps_hat(p_hat, world, perc)
     is_r2 = p.variant == R2
-    eps = jnp.where(p.variant == R0, perc.eps_max, e_hat) * p.eps_scale
+    bounds = tuple(e * p.eps_scale for e in dyn.error_bounds(
+        jnp.where(p.variant == R0, perc.eps_max, e_hat)))
+    eps = bounds[0]  # the position's
     top = p.supervisor.betas.shape[-1] - 1
     level = jnp.where(is_r2, level, top)
     beta = jnp.where(is_r2, p.supervisor.betas[level], 100.0)
     v_max = p.supervisor.v_maxs[level]
-    env, covered = envelope(tables, p.world_index, p_hat, eps + 2 * st.dt * v_max, beta,
-                            st.window)
+    env, covered = envelope(tables, p.world_index, p_hat,
+                            eps + 2 * st.dt * dyn.position_rate(v_max), beta, st.window)
     L = jnp.where(is_r2, env, tables.global_L[p.world_index])
     h, lfh, lgh = barrier_terms(x_hat, world, dyn)
-    a, b = margin_coefficients(L, eps, p.gamma)
+    a, b = margin_coefficients(L, bounds, p.gamma)
     G, c = constraint_rows(h, lfh, lgh, a, p.gamma)
     u_nom = nominal_control(x_hat, world.route, v_max, p.gain, dyn)
-    res = safety_filter(u_nom, G, c, dyn.input_half_width(v_max), b,
+    res = safety_filter(u_nom, G, c, dyn.input_box(v_max), b,
                         mask=world.obstacle_mask, working_set=st.working_set)
     return Control(
         x_hat=x_hat, sigma_true=sigma_true, sigma_star=e_hat / perc.confidence, eps=eps,
@@ -129,7 +133,7 @@ def control(key, x, level, world: World, tables: LipschitzTables, p: RunParams,
         margin=value_at_min(h, safety_margin(a, b, res.u)),
         rows_finite=jnp.all(jnp.isfinite(G)) & jnp.all(jnp.isfinite(c))
         & jnp.all(jnp.isfinite(b)),
-        env=L, covered=covered | ~is_r2)
+        env=L, covered=(covered | ~is_r2) & dyn.in_box(x) & dyn.in_box(x_hat))
 
 
 def step(s: SimState, key, world: World, tables: LipschitzTables, p: RunParams,
@@ -158,12 +162,12 @@ def step(s: SimState, key, world: World, tables: LipschitzTables, p: RunParams,
     switched = switched & supervised
 
     pos_new = dyn.position(x_new)
-    h_all = barrier_terms(x_new, world, dyn)[0]
+    h_all = clearances(x_new, world, dyn)
     s_true = route_progress(pos_new, world.route)
     improved = s_true > s.s_best + st.deadlock_progress
     s_best = jnp.where(alive & improved, s_true, s.s_best)
     t_best = jnp.where(alive & improved, t + 1, s.t_best)
-    reached = safe_norm(pos_new - world.goal) < st.goal_tolerance
+    reached = safe_norm(dyn.barrier_point(x_new) - world.goal) < st.goal_tolerance
     deadlocked = (t + 1 - t_best) > st.deadlock_steps
     new = SimState(t=t + 1, x=x_new, sup=new_sup, done=s.done | reached | deadlocked | ~finite,
                    s_best=s_best, t_best=t_best)

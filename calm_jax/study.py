@@ -46,6 +46,7 @@ from hydra.core.hydra_config import HydraConfig
 from calm_jax import config as C
 from calm_jax import job_metrics, runtime, tree
 from calm_jax.constants import ROBOT_NAMES
+from calm_jax.dynamics import SINGLE_INTEGRATOR, Dynamics
 from calm_jax.intervals import wilson_interval
 from calm_jax.lipschitz import LipschitzTables, build_tables
 from calm_jax.params import run_params, static_for, window_for
@@ -92,7 +93,7 @@ def study_runs(sc: C.StudyConf) -> list[Run]:
 
 @functools.cache
 def _table_builder(lo: tuple, hi: tuple, dtype: str, cell: float, n_pairs: int,
-                   certified: bool, n_global_pairs: int, batch: int):
+                   certified: bool, n_global_pairs: int, batch: int, dyn: Dynamics):
     """jit(lax.map(build_tables)) over stacked worlds sharing the workspace lo..hi (static:
     build_tables sizes its grid from them on the host)."""
     lo_a, hi_a = np.asarray(lo, dtype), np.asarray(hi, dtype)
@@ -101,14 +102,14 @@ def _table_builder(lo: tuple, hi: tuple, dtype: str, cell: float, n_pairs: int,
         key, world = args
         world = dataclasses.replace(world, lo=lo_a, hi=hi_a)
         return build_tables(key, world, cell, n_pairs, n_global_pairs=n_global_pairs,
-                            certified=certified)
+                            certified=certified, dyn=dyn)
 
     return jax.jit(lambda keys, worlds: jax.lax.map(one, (keys, worlds), batch_size=batch))
 
 
 def build_tables_batched(table_seeds, worlds: World, cell: float, n_pairs: int, *,
                          certified: bool = True, n_global_pairs: int = 20000,
-                         batch: int = 2) -> LipschitzTables:
+                         batch: int = 2, dyn: Dynamics = SINGLE_INTEGRATOR) -> LipschitzTables:
     """Lipschitz tables of W stacked worlds (one workspace) in one jitted call; table_seeds
     (W,) keys each world's sampling as ``build_tables(jax.random.key(seed), ...)`` does.
     ``batch`` worlds are vmapped at once (the rest of the stack is a lax.map, bounding the
@@ -118,7 +119,7 @@ def build_tables_batched(table_seeds, worlds: World, cell: float, n_pairs: int, 
         raise ValueError("build_tables_batched: the worlds must share one workspace lo..hi")
     fn = _table_builder(tuple(lo[0].tolist()), tuple(hi[0].tolist()), str(lo.dtype),
                         float(cell), int(n_pairs), bool(certified), int(n_global_pairs),
-                        int(batch))
+                        int(batch), dyn)
     keys = jax.vmap(jax.random.key)(jnp.asarray(np.asarray(table_seeds), jnp.uint32))
     return fn(keys, worlds)
 
@@ -204,7 +205,7 @@ def run_study(cfg: C.Config, sc: C.StudyConf | None = None, *,
             stacked = tree.stack(stack)
             tables = jax.block_until_ready(build_tables_batched(
                 seeds, stacked, wc.cell, wc.n_pairs, certified=wc.certified,
-                n_global_pairs=sc.n_global_pairs, batch=sc.table_batch))
+                n_global_pairs=sc.n_global_pairs, batch=sc.table_batch, dyn=static.dynamics))
             t2 = time.perf_counter()
             t_tables += t2 - t1
             params = [run_params(robot_cfgs[r.robot], r.noise_seed, slot[r.world])

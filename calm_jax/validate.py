@@ -20,6 +20,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from calm_jax.config import TINY, Config, ConfigError, Ref, level_speeds
+from calm_jax.dynamics import DYNAMICS, make_dynamics, parameters
 from calm_jax.lipschitz import grid_shape, window_size
 from calm_jax.params import half_width
 from calm_jax.world import World, build_world, geometry_problems
@@ -228,6 +229,30 @@ def _step_problems(cfg: Config, p: list[str]) -> None:
            "h < 0 otherwise)")
 
 
+def _dynamics_problems(cfg: Config, p: list[str]) -> None:
+    """A dynamics parameter set away from its default that the chosen dynamics does not take
+    (a typo'd or leftover override), and the double integrator's velocity box, which must hold
+    every level's speed cap."""
+    d = cfg.dynamics
+    if not _passes(cfg, "dynamics.name"):
+        return
+    takes = parameters(d.name)
+    for f in dataclasses.fields(d):
+        if f.name == "name" or f.name in takes:
+            continue
+        value = getattr(d, f.name)
+        _check(p, value == f.default, f"dynamics.{f.name}", value,
+               f"is a parameter of {', '.join(n for n in DYNAMICS if f.name in parameters(n))}"
+               f", not of dynamics.name = {d.name!r}")
+    if "velocity_bound" in takes:
+        vb, s = d.velocity_bound, cfg.supervisor
+        speeds = level_speeds(s) if _numbers(s.v_maxs) and _real(s.speed_scale) else []
+        _check(p, lambda: _num(vb, 0, 1e3, lo_open=True) and all(v <= vb for v in speeds),
+               "dynamics.velocity_bound", vb,
+               f"must be finite, in (0, 1000] m/s and >= every level's speed cap "
+               f"{speeds!r} (the nominal speeds must lie in the box the constants cover)")
+
+
 def cross_problems(cfg: Config) -> list[str]:
     """The checks between fields: orderings, the supervisor's levels, the fields counted in
     steps of sim.dt (horizon, deadlock_time, gamma * dt < 1) and seed + seeds."""
@@ -235,6 +260,7 @@ def cross_problems(cfg: Config) -> list[str]:
     _ordered_problems(cfg, p)
     _level_problems(cfg, p)
     _step_problems(cfg, p)
+    _dynamics_problems(cfg, p)
     if _passes(cfg, "seed") and _passes(cfg, "seeds"):  # else its own rule has reported it
         _check(p, lambda: cfg.seed + cfg.seeds <= 2**31 - 1, "seed", cfg.seed,
                RULES["seed"].why)
@@ -261,11 +287,21 @@ def world_problems(cfg: Config, world: World) -> list[str]:
     start, goal = np.asarray(world.start).tolist(), np.asarray(world.goal).tolist()
     _check(p, math.dist(start, goal) > sim.goal_tolerance, "world.goal", goal,
            f"within sim.goal_tolerance = {sim.goal_tolerance!r} m of world.start = {start}")
+    dyn = make_dynamics(cfg.dynamics)
+    offset = dyn.barrier_offset
+    if offset > 0 and world.n_obstacles:
+        m = np.asarray(world.obstacle_mask)
+        gap = (np.linalg.norm(np.asarray(world.centers)[m] - np.asarray(start), axis=1)
+               - np.asarray(world.barrier_radii)[m])
+        _check(p, gap.min() >= offset, "world.start", start,
+               f"is {gap.min():.3g} m clear of an obstacle's barrier radius, less than the "
+               f"barrier point's offset {offset!r} m of dynamics.name = {cfg.dynamics.name!r}")
     nx, ny = grid_shape(world, w.cell)
-    size = nx * ny * world.n_obstacles * 3 * w.n_pairs
+    size = nx * ny * world.n_obstacles * 3 * dyn.error_blocks * w.n_pairs
     _check(p, size <= 2**28, "world.cell", w.cell,
            f"the Lipschitz tables would hold {size:.3g} values ({nx} x {ny} cells x "
-           f"{world.n_obstacles} obstacles x 3 x world.n_pairs = {w.n_pairs}), more than "
+           f"{world.n_obstacles} obstacles x {3 * dyn.error_blocks} x world.n_pairs = "
+           f"{w.n_pairs}), more than "
            "2^28: use a larger world.cell or fewer world.n_pairs")
     half = half_width(cfg)
     win = window_size(w.cell, half)

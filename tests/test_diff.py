@@ -12,12 +12,19 @@ from calm_jax import diff, sweep
 from calm_jax.sharding import stack_params
 
 
-@pytest.fixture(scope="module", params=["r0", "r1", "r2"])
+@pytest.fixture(scope="module", params=[("r0", "single_integrator"), ("r1", "single_integrator"),
+                                        ("r2", "single_integrator"), ("r2", "unicycle"),
+                                        ("r1", "double_integrator")],
+                ids=lambda p: "-".join(p))
 def problem(request):
-    """A short rollout next to the first opening, where the filter is active."""
+    """A short rollout next to the first opening, where the filter is active (the double
+    integrator starts further back: its margin holds it off farther, and at [2.6, 0.3] it is
+    pushed back behind the route's start, where the loss is flat)."""
+    robot, dynamics = request.param
+    start = [1.6, 0.3] if dynamics == "double_integrator" else [2.6, 0.3]
     cfg = C.replace(C.Config(), **{
-        "robot.name": request.param, "sim.horizon": 0.6, "world.start": [2.6, 0.3],
-        "robot.eps_scale": 1.2})
+        "robot.name": robot, "dynamics.name": dynamics, "sim.horizon": 0.6,
+        "world.start": start, "robot.eps_scale": 1.2})
     g = sweep.seed_group(cfg, 3)
     params = stack_params(g.params)
     theta = diff.init_theta(jax.tree.map(lambda a: a[0], params), g.static.dt)

@@ -1,23 +1,34 @@
-"""The dynamics protocol: a control-affine system x' = f(x) + g(x) u (eq. 1) whose planar
-position is what barriers, perception and the route see."""
+"""The dynamics protocol: a control-affine system x' = f(x) + g(x) u (eq. 1) with a planar
+position (what perception and the route see) and a barrier point (what the barriers and the
+nominal controller act on), and the CBF it enforces with the closed-form filter."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Protocol
 
 import jax
 
 
 class Dynamics(Protocol):
-    """A control-affine robot. Implementations are frozen dataclasses (hashable: they are part
-    of the compiled program's static signature, :class:`calm_jax.params.Static`).
+    """A control-affine robot. Implementations are frozen dataclasses of Python floats
+    (hashable: they are part of the compiled program's static signature,
+    :class:`calm_jax.params.Static`).
 
-    Shapes: state x (n,), input u (m,), position (2,). Lie derivatives of barriers are taken by
-    autodiff through :meth:`drift` and :meth:`input_matrix` (:mod:`calm_jax.barrier`).
+    Shapes: state x (n,), input u (m,) with m = 2 (the filter's closed form is 2-D), planar
+    points (2,). The state is split into J error blocks (the position first, then the
+    coordinates with their own sensor, e.g. the heading), each with an error bound
+    (:meth:`error_bounds`) and its own Lipschitz constants (:mod:`calm_jax.lipschitz`):
+    |m(x) - m(x_hat)| <= sum_j L_j eps_j over the full state.
     """
 
     state_dim: int
     input_dim: int
+    error_blocks: int
+    """J: the position, then one block per further sensor."""
+    barrier_offset: float
+    """Largest distance between :meth:`barrier_point` and :meth:`position` [m]: barrier radii
+    are inflated by it, so the body (a disc at the position) is clear when the point is."""
 
     def drift(self, x: jax.Array) -> jax.Array:
         """f(x) of eq. (1); (n,) -> (n,)."""
@@ -26,21 +37,51 @@ class Dynamics(Protocol):
         """g(x) of eq. (1); (n,) -> (n, m)."""
 
     def position(self, x: jax.Array) -> jax.Array:
-        """The planar position barriers, perception and the route see; (n,) -> (2,)."""
+        """The body's planar position (perception, route progress, collisions); -> (2,)."""
 
     def with_position(self, x: jax.Array, p: jax.Array) -> jax.Array:
-        """The state x with its position replaced by p (an estimate's); -> (n,)."""
+        """The state x with its position replaced by p; -> (n,)."""
 
-    def initial_state(self, start: jax.Array) -> jax.Array:
-        """The state at rest at the world's start position; (2,) -> (n,)."""
+    def barrier_point(self, x: jax.Array) -> jax.Array:
+        """The point the barriers and the nominal controller act on; -> (2,)."""
 
-    def input_half_width(self, v_max: jax.Array) -> jax.Array:
-        """The filter's input box |u_i| <= this at the speed cap v_max (same on every axis:
-        :func:`calm_jax.filter.safety_filter` solves over a symmetric box); () -> ()."""
+    def cbf(self, h: Callable) -> Callable:
+        """The relative-degree-1 CBF B(x) the filter enforces, from a barrier h(q) of the
+        barrier point q (radius already inflated by :attr:`barrier_offset`); -> x -> ()."""
+
+    def initial_state(self, start: jax.Array, heading: jax.Array) -> jax.Array:
+        """The state at rest at ``start`` (2,) facing ``heading`` () [rad]; -> (n,)."""
+
+    def input_box(self, v_max: jax.Array) -> jax.Array:
+        """The filter's input box at the speed cap v_max: (2, m) rows (lower, upper)."""
+
+    def position_rate(self, v_max):
+        """Bound on |p_i'| per axis at the speed cap v_max (the envelope window's reach)."""
 
     def track(self, x: jax.Array, v_des: jax.Array) -> jax.Array:
-        """The input that moves the position with planar velocity v_des (the nominal
+        """The input that moves the barrier point with planar velocity v_des (the nominal
         controller's command); (n,), (2,) -> (m,)."""
 
     def integrate(self, x: jax.Array, u: jax.Array, dt) -> jax.Array:
         """The state after holding u for one step dt; -> (n,)."""
+
+    def error_bounds(self, eps_position) -> tuple:
+        """The error bound of each block (J,), the position's first: eps_position."""
+
+    def estimate(self, key: jax.Array, x: jax.Array, p_hat: jax.Array) -> jax.Array:
+        """The state estimate: position p_hat, other coordinates from their own sensor (errors
+        within its bound); -> (n,)."""
+
+    def table_states(self, p1, p2, w, spread) -> list:
+        """One pair of states per error block for the Lipschitz slopes, differing only in that
+        block: the positions p1, p2 (2,); the other coordinates drawn over the covered box
+        from uniforms w[0] (n - 2,), the second pair's within ``spread`` from w[1];
+        -> J pairs ((n,), (n,))."""
+
+    def lipschitz_sup(self, rho: jax.Array) -> jax.Array:
+        """Upper bounds of ||D_j L_f B||, ||D_j L_g B||, ||D_j B|| per block j (block-major)
+        over the covered states whose barrier point is at least rho from the obstacle's
+        centre; -> (3 J,)."""
+
+    def in_box(self, x: jax.Array) -> jax.Array:
+        """The state lies in the box the Lipschitz constants cover; -> () bool."""

@@ -10,10 +10,13 @@ import jax.numpy as jnp
 
 @dataclasses.dataclass(frozen=True)
 class SingleIntegrator:
-    """x = p (2,), u (2,) a planar velocity; see :class:`calm_jax.dynamics.Dynamics`."""
+    """x = p (2,), u (2,) a planar velocity in the box |u_i| <= v_max; see
+    :class:`calm_jax.dynamics.Dynamics`. B = h (the barrier of the position itself)."""
 
     state_dim: int = 2
     input_dim: int = 2
+    error_blocks: int = 1
+    barrier_offset: float = 0.0
 
     def drift(self, x):
         return jnp.zeros_like(x)
@@ -27,10 +30,19 @@ class SingleIntegrator:
     def with_position(self, x, p):
         return p
 
-    def initial_state(self, start):
+    def barrier_point(self, x):
+        return x
+
+    def cbf(self, h):
+        return h
+
+    def initial_state(self, start, heading):
         return start
 
-    def input_half_width(self, v_max):
+    def input_box(self, v_max):
+        return v_max  # a scalar half-width: the symmetric box [-v_max, v_max]^2
+
+    def position_rate(self, v_max):
         return v_max
 
     def track(self, x, v_des):
@@ -38,3 +50,19 @@ class SingleIntegrator:
 
     def integrate(self, x, u, dt):
         return x + dt * u
+
+    def error_bounds(self, eps_position):
+        return (eps_position,)
+
+    def estimate(self, key, x, p_hat):
+        return p_hat
+
+    def table_states(self, p1, p2, w, spread):
+        return [(p1, p2)]
+
+    def lipschitz_sup(self, rho):
+        """Exact for a circular barrier: L_f h = 0, ||D L_g h|| = 1 / rho, ||D h|| = 1."""
+        return jnp.stack([jnp.zeros_like(rho), 1.0 / rho, jnp.ones_like(rho)])
+
+    def in_box(self, x):
+        return jnp.ones((), bool)

@@ -1,0 +1,115 @@
+"""A unicycle whose barriers act on a look-ahead point (relative degree 1 in both inputs).
+
+State x = (p_x, p_y, theta), the axle position and heading. Inputs u = (v, w): the forward
+speed v [m/s] and the turn input w = l omega [m/s], the turn rate omega scaled by the look-ahead
+distance l, so that the look-ahead point q = p + l e(theta) moves with q' = R(theta) u
+(e = (cos, sin), R the rotation by theta). Hence:
+
+* the filter's cost ||u - u_nom||^2 is the change of q's velocity, and ||u|| = ||q'||;
+* L_g B = R(theta)^T n (n the unit normal of the obstacle at q) has norm 1, as for the single
+  integrator, and L_f B = 0.
+
+Barrier radius: B(x) = ||q - c|| - (r + d_robot / 2 + l). Since ||p - q|| = l, B >= 0 gives
+||p - c|| >= ||q - c|| - l >= r + d_robot / 2: the body disc is clear of the obstacle.
+
+Input box at the speed cap v_max: v in [v_min_ratio v_max, v_max], |omega| <= turn_ratio v_max
+(|w| <= l turn_ratio v_max): the supervisor's levels scale both bounds. The heading sensor's
+error is at most ``heading_error`` [rad]: the error blocks are the position (eps_p) and the
+heading (heading_error), each with its own Lipschitz constants.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax.numpy as jnp
+
+from calm_jax.perception import bounded_noise
+
+
+@dataclasses.dataclass(frozen=True)
+class Unicycle:
+    """See the module doc and :class:`calm_jax.dynamics.Dynamics`."""
+
+    lookahead: float = 0.1
+    v_min_ratio: float = -0.5
+    turn_ratio: float = 10.0
+    heading_error: float = 0.05
+    state_dim: int = 3
+    input_dim: int = 2
+    error_blocks: int = 2
+
+    @property
+    def barrier_offset(self) -> float:
+        return self.lookahead
+
+    def drift(self, x):
+        return jnp.zeros_like(x)
+
+    def input_matrix(self, x):
+        c, s = jnp.cos(x[2]), jnp.sin(x[2])
+        z = jnp.zeros_like(c)
+        return jnp.stack([jnp.stack([c, z]), jnp.stack([s, z]),
+                          jnp.stack([z, z + 1.0 / self.lookahead])])
+
+    def position(self, x):
+        return x[:2]
+
+    def with_position(self, x, p):
+        return jnp.concatenate([p, x[2:]])
+
+    def barrier_point(self, x):
+        return x[:2] + self.lookahead * jnp.stack([jnp.cos(x[2]), jnp.sin(x[2])])
+
+    def cbf(self, h):
+        return lambda x: h(self.barrier_point(x))
+
+    def initial_state(self, start, heading):
+        return jnp.concatenate([start, heading[None]])
+
+    def input_box(self, v_max):
+        w = self.lookahead * self.turn_ratio * v_max
+        return jnp.stack([jnp.stack([self.v_min_ratio * v_max, -w]), jnp.stack([v_max, w])])
+
+    def position_rate(self, v_max):
+        return max(1.0, abs(self.v_min_ratio)) * v_max
+
+    def track(self, x, v_des):
+        c, s = jnp.cos(x[2]), jnp.sin(x[2])
+        return jnp.stack([c * v_des[0] + s * v_des[1], c * v_des[1] - s * v_des[0]])
+
+    def integrate(self, x, u, dt):
+        """Exact for u held over the step (an arc; a segment where the turn rate is 0)."""
+        v, omega = u[0], u[1] / self.lookahead
+        th = x[2] + dt * omega
+        half = 0.5 * dt * omega
+        # chord of the arc: dt v sinc(half) along the mid heading (sinc is smooth at 0)
+        chord = dt * v * jnp.sinc(half / math.pi)
+        mid = x[2] + half
+        return jnp.stack([x[0] + chord * jnp.cos(mid), x[1] + chord * jnp.sin(mid), th])
+
+    def error_bounds(self, eps_position):
+        return (eps_position, self.heading_error)
+
+    def estimate(self, key, x, p_hat):
+        e = bounded_noise(key, self.heading_error, 1, x.dtype)
+        return jnp.concatenate([p_hat, x[2:] + e])
+
+    def table_states(self, p1, p2, w, spread):
+        th1 = 2.0 * math.pi * w[0, :1] - math.pi
+        th2 = th1 + spread * (2.0 * w[1, :1] - 1.0)
+        x1 = jnp.concatenate([p1, th1])
+        return [(x1, jnp.concatenate([p2, th1])), (x1, jnp.concatenate([p1, th2]))]
+
+    def lipschitz_sup(self, rho):
+        """Position: ||D_p B|| = |n| = 1, ||D_p L_g B|| = ||R^T P / rho|| <= 1 / rho; heading:
+        |D_theta B| = |l n . e_perp| <= l, ||D_theta L_g B|| <= 1 + l / rho (the rotation of
+        R^T plus the normal's turn); L_f B = 0."""
+        z, one = jnp.zeros_like(rho), jnp.ones_like(rho)
+        return jnp.stack([z, 1.0 / rho, one, z, 1.0 + self.lookahead / rho,
+                          self.lookahead * one])
+
+    def in_box(self, x):
+        return jnp.ones((), bool)
+

@@ -1,0 +1,126 @@
+"""The robots beyond the single integrator: the dynamics protocol's maths (tracking, exact
+integration, the body-safety argument of the unicycle's inflated radius, the certified
+Lipschitz bounds) and their config checks."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from calm_jax import config as C
+from calm_jax.barrier import circle_barrier, lie_derivatives, obstacle_barrier
+from calm_jax.constants import D_ROBOT
+from calm_jax.dynamics import DYNAMICS, DoubleIntegrator, Unicycle, make_dynamics, parameters
+from calm_jax.validate import validate
+
+ROBOTS = {"unicycle": Unicycle(), "double_integrator": DoubleIntegrator()}
+CENTER, RADIUS = np.array([0.3, -0.2]), 0.6
+reals = st.floats(-3.0, 3.0)
+
+
+def _state(dyn, p, extra):
+    """A state at position p with the other coordinates from ``extra`` (in the covered box)."""
+    if isinstance(dyn, Unicycle):
+        return jnp.array([*p, extra[0]])
+    return jnp.array([*p, *np.clip(extra, -dyn.velocity_bound, dyn.velocity_bound)])
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(p=st.tuples(reals, reals), extra=st.tuples(reals, reals), v=st.tuples(reals, reals))
+def test_track_moves_the_barrier_point_as_asked(name, p, extra, v):
+    """Unicycle: q' = v_des exactly. Double integrator: the commanded acceleration drives the
+    velocity toward v_des (d/dt |v - v_des|^2 < 0)."""
+    dyn = ROBOTS[name]
+    x, v = _state(dyn, p, extra), jnp.array(v)
+    u = dyn.track(x, v)
+    xdot = dyn.drift(x) + dyn.input_matrix(x) @ u
+    if name == "unicycle":
+        qdot = jax.jvp(dyn.barrier_point, (x,), (xdot,))[1]
+        np.testing.assert_allclose(qdot, v, atol=1e-6)
+    else:
+        err = x[2:] - v
+        assert float(err @ xdot[2:]) <= 0.0
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+@settings(max_examples=20, deadline=None, derandomize=True)
+@given(p=st.tuples(reals, reals), extra=st.tuples(reals, reals), u=st.tuples(reals, reals))
+def test_integrate_is_the_flow_of_the_held_input(name, p, extra, u):
+    """One step of integrate equals the flow of x' = f + g u with u held (RK4, 100 steps)."""
+    dyn = ROBOTS[name]
+    x, u, dt, n = _state(dyn, p, extra), jnp.array(u), 0.05, 100  # float64 (conftest)
+
+    def f(y):
+        return dyn.drift(y) + dyn.input_matrix(y) @ u
+
+    def rk4(_, y, h=dt / n):
+        k1 = f(y)
+        k2 = f(y + h / 2 * k1)
+        k3 = f(y + h / 2 * k2)
+        return y + h / 6 * (k1 + 2 * k2 + 2 * k3 + f(y + h * k3))
+
+    np.testing.assert_allclose(dyn.integrate(x, u, dt), jax.lax.fori_loop(0, n, rk4, x),
+                               atol=1e-10)
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(p=st.tuples(reals, reals), th=reals)
+def test_unicycle_look_ahead_barrier_keeps_the_body_clear(p, th):
+    """B >= 0 (look-ahead point outside r + d/2 + l) implies the body's clearance >= 0."""
+    dyn = ROBOTS["unicycle"]
+    x = jnp.array([*p, th])
+    B = obstacle_barrier(dyn, CENTER, RADIUS)(x)
+    if float(B) >= 0:
+        assert float(circle_barrier(x[:2], CENTER, RADIUS)) >= -1e-6
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(p=st.tuples(reals, reals), extra=st.tuples(reals, reals))
+def test_lipschitz_sup_bounds_the_derivatives(name, p, extra):
+    """||D_j m(x)|| <= lipschitz_sup(rho(x)) per error block j for m = (L_f B, L_g B, B), with
+    rho the barrier
+    point's distance from the centre, at every covered state outside the inflated obstacle
+    (the bound the certified tables rest on)."""
+    dyn = ROBOTS[name]
+    x = _state(dyn, p, extra)
+    rho = float(jnp.linalg.norm(dyn.barrier_point(x) - CENTER))
+    if rho < RADIUS + D_ROBOT / 2 + dyn.barrier_offset:
+        return
+    h_fn = obstacle_barrier(dyn, CENTER, RADIUS)
+    jac = jax.jacobian(lambda y: lie_derivatives(h_fn, y, dyn))(x)
+    norms = [n for cols in (slice(0, 2), slice(2, None))  # blocks: position, then the rest
+             for n in (np.linalg.norm(jac[1][cols]), np.linalg.norm(jac[2][:, cols], 2),
+                       np.linalg.norm(jac[0][cols]))]
+    bound = np.asarray(dyn.lipschitz_sup(jnp.asarray(rho)))
+    assert np.all(np.asarray(norms) <= bound * (1 + 1e-5) + 1e-6), (norms, bound)
+
+
+def test_every_dynamics_has_a_config_file_and_takes_its_schema_fields():
+    for name in DYNAMICS:
+        dyn = make_dynamics(C.DynamicsConf(name=name))
+        assert isinstance(dyn, DYNAMICS[name])
+        for f in parameters(name):
+            assert hasattr(C.DynamicsConf, f)
+    assert parameters("single_integrator") == ()
+
+
+@pytest.mark.parametrize("changes, field, needle", [
+    ({"dynamics.lookahead": 0.4}, "dynamics.lookahead", "parameter of unicycle"),
+    ({"dynamics.name": "unicycle", "dynamics.alpha1": 3.0}, "dynamics.alpha1",
+     "parameter of double_integrator"),
+    ({"dynamics.name": "double_integrator", "dynamics.velocity_bound": 0.5},
+     "dynamics.velocity_bound", "every level's speed cap"),
+    ({"dynamics.name": "unicycle", "dynamics.lookahead": 0.0}, "dynamics.lookahead", "(0, 10]"),
+    ({"dynamics.name": "unicycle", "dynamics.v_min_ratio": 2.0}, "dynamics.v_min_ratio",
+     "[-1, 1]"),
+    ({"dynamics.name": "unicycle", "dynamics.lookahead": 5.0}, "world.start", "offset 5.0"),
+])
+def test_bad_dynamics_configs_name_the_field(changes, field, needle):
+    with pytest.raises(C.ConfigError) as e:
+        validate(C.replace(C.Config(), **changes))
+    assert any(p.startswith(f"{field} = ") and needle in p for p in e.value.problems), \
+        e.value.problems
