@@ -6,7 +6,7 @@ Public API (see README; imported lazily, so ``import calm_jax`` does not start J
     Config, validate, ConfigError         configuration schema and eager validation
     run_configs                            many configs -> batched rollouts -> per-job results
     RunParams, Static, rollout, batch_rollout   the jitted rollout itself
-    Dynamics, SingleIntegrator            the robot's dynamics (the pluggable piece)
+    Dynamics, SingleIntegrator, Unicycle, DoubleIntegrator   the robot's dynamics
 """
 
 import importlib
@@ -21,6 +21,7 @@ _EXPORTS = {
     "World": "calm_jax.world", "cluttered_world": "calm_jax.world",
     "gap_world": "calm_jax.world", "make_world": "calm_jax.world",
     "Dynamics": "calm_jax.dynamics", "SingleIntegrator": "calm_jax.dynamics",
+    "Unicycle": "calm_jax.dynamics", "DoubleIntegrator": "calm_jax.dynamics",
 }
 __all__ = sorted(_EXPORTS)
 

@@ -27,6 +27,8 @@ from calm_jax.world import World  # noqa: E402
 MAX_FRAMES = 100
 """Frames per GIF at most: longer runs are decimated (every k-th step)."""
 FPS = 12
+HEADING_LENGTH = 0.8
+"""Length [m] of the drawn heading of a robot whose barrier point is ahead of its body."""
 
 
 def frame_steps(alive: np.ndarray, max_frames: int = MAX_FRAMES) -> np.ndarray:
@@ -48,10 +50,12 @@ def _binding(world: World, x: np.ndarray) -> tuple[int, float]:
 
 
 def _heading(dyn: Dynamics, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-    """Per step: the segment from the body to the barrier point (when it is ahead of the body),
-    else the position's velocity under the applied input (1 s of it); (T, 2)."""
+    """Per step: the direction from the body to its barrier point (when that is ahead of the
+    body: the unicycle's heading), drawn HEADING_LENGTH long, else the position's velocity
+    under the applied input (1 s of it); (T, 2)."""
     if dyn.barrier_offset:
-        return np.asarray(jax.vmap(lambda x: dyn.barrier_point(x) - dyn.position(x))(states))
+        d = np.asarray(jax.vmap(lambda x: dyn.barrier_point(x) - dyn.position(x))(states))
+        return HEADING_LENGTH * d / np.linalg.norm(d, axis=-1, keepdims=True)
     return np.asarray(jax.vmap(lambda x, u: jax.jvp(
         dyn.position, (x,), (dyn.drift(x) + dyn.input_matrix(x) @ u,))[1])(states, inputs))
 
