@@ -32,8 +32,6 @@ from calm_jax.dynamics import SINGLE_INTEGRATOR, Dynamics
 from calm_jax.tree import pytree_dataclass
 from calm_jax.world import World
 
-N_QUANTITIES = 3  # L_f B, L_g B, B (alpha o B = gamma * B), per error block
-
 
 @pytree_dataclass
 class LipschitzTables:

@@ -53,7 +53,8 @@ class Dynamics(Protocol):
         """The state at rest at ``start`` (2,) facing ``heading`` () [rad]; -> (n,)."""
 
     def input_box(self, v_max: jax.Array) -> jax.Array:
-        """The filter's input box at the speed cap v_max: (2, m) rows (lower, upper)."""
+        """The filter's input box at the speed cap v_max: (2, m) rows (lower, upper), or a
+        scalar half-width for the symmetric box (:func:`calm_jax.filter.safety_filter`)."""
 
     def position_rate(self, v_max):
         """Bound on |p_i'| per axis at the speed cap v_max (the envelope window's reach)."""
