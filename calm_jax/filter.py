@@ -76,6 +76,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from calm_jax._math import norm2, safe_norm, safe_sqrt
+from calm_jax.lanes import while_live
 
 PROJECTION_STEPS = 16
 """Newton steps for the multiplier of each single-row projection of ``u_nom``."""
@@ -574,13 +575,13 @@ def _swap(s: _Round):
     return _top(key, k)
 
 
-def _rounds(solve, init, max_rounds):
-    """``solve(state, W)`` on ``init.W``, then on swapped working sets, while not done (a
-    ``lax.while_loop``; under ``vmap`` it runs while ANY instance is not done, and not at all
-    when every instance starts done)."""
-    return jax.lax.while_loop(
-        lambda s: ~s.done & (s.rounds < max_rounds),
-        lambda s: solve(s, jnp.where(s.rounds == 0, s.W, _swap(s))), init)
+def _rounds(solve, args, init, max_rounds):
+    """``solve(args, state, W)`` on ``init.W``, then on swapped working sets, while not done.
+    Under ``vmap`` each round runs on the instances still in the loop only
+    (:func:`calm_jax.lanes.while_live`), and not at all when every instance starts done."""
+    return while_live(lambda s: ~s.done & (s.rounds < max_rounds),
+                      lambda a, s: solve(a, s, jnp.where(s.rounds == 0, s.W, _swap(s))),
+                      args, init)
 
 
 def _qp_phase(rows, faces, u_nom, box, W0, box_ok, rtol, projection_steps, max_rounds):
@@ -591,7 +592,8 @@ def _qp_phase(rows, faces, u_nom, box, W0, box_ok, rtol, projection_steps, max_r
     nothing to do."""
     zero = jnp.zeros((), jnp.int32)
 
-    def solve(s, W):
+    def solve(a, s, W):
+        rows, faces, u_nom, box = a
         rw = _take_rows(rows, W)
         wb = _with_box(rw, faces)
         groups, mu = _qp_candidates(rw, wb, u_nom[0], u_nom[1], projection_steps)
@@ -610,7 +612,7 @@ def _qp_phase(rows, faces, u_nom, box, W0, box_ok, rtol, projection_steps, max_r
                   jnp.zeros((), u_nom.dtype),
                   jnp.zeros((K,), u_nom.dtype), jnp.zeros((K,), bool), jnp.asarray(2, jnp.int32),
                   box_ok, box_ok, zero)
-    return _rounds(solve, init, max_rounds)
+    return _rounds(solve, (rows, faces, u_nom, box), init, max_rounds)
 
 
 def _minmax_phase(rows, u0, box, W0, skip, rtol, max_rounds):
@@ -619,9 +621,10 @@ def _minmax_phase(rows, u0, box, W0, skip, rtol, max_rounds):
     minimiser for all rows). ``skip``: nothing to do (the QP phase was certified)."""
     K = rows.c.shape[0]
     zero = jnp.zeros((), jnp.int32)
-    f_u = jnp.zeros((2,), u0.dtype)  # (the QP cost does not enter the min-max ranks)
 
-    def solve(s, W):
+    def solve(a, s, W):
+        rows, box = a
+        f_u = jnp.zeros((2,), rows.c.dtype)  # (the QP cost does not enter the min-max ranks)
         rw = _take_rows(rows, W)
         common = rw.scale / jnp.max(rw.scale)
         groups = _minmax_candidates((rw.gx * common, rw.gy * common, rw.c * common,
@@ -647,7 +650,7 @@ def _minmax_phase(rows, u0, box, W0, skip, rtol, max_rounds):
     init = _Round(W0, zero, zero, jnp.zeros((), u0.dtype), u0, jnp.asarray(jnp.inf, u0.dtype),
                   jnp.zeros((K,), u0.dtype),
                   jnp.zeros((K,), bool), zero, skip, skip, zero)
-    return _rounds(solve, init, max_rounds)
+    return _rounds(solve, (rows, box), init, max_rounds)
 
 
 def _as_box(box, dtype):
