@@ -615,6 +615,27 @@ def _qp_phase(rows, faces, u_nom, box, W0, box_ok, rtol, projection_steps, max_r
     return _rounds(solve, (rows, faces, u_nom, box), init, max_rounds)
 
 
+def _qp_winner(qp: _Round, rows, faces, u_nom, box):
+    """The QP phase's solution ``qp.u`` with the derivative of its winning closed form on the
+    live ``rows``, ``faces``, ``u_nom`` and ``box``. Only a derivative recomputes the closed
+    form (a ``custom_jvp``; its value is ``qp.u`` bit for bit): a plain rollout does not pay
+    for it."""
+
+    def closed_form(rows, faces, u_nom, box):
+        live = _take_rows(rows, qp.W)
+        return _qp_point(qp.group, qp.index, live, _with_box(live, faces), u_nom, box, qp.mu)
+
+    @jax.custom_jvp
+    def point(rows, faces, u_nom, box):
+        return qp.u
+
+    @point.defjvp
+    def _jvp(primals, tangents):
+        return qp.u, jax.jvp(closed_form, primals, tangents)[1]
+
+    return point(rows, faces, u_nom, box)
+
+
 def _minmax_phase(rows, u0, box, W0, skip, rtol, max_rounds):
     """``min_u max_k`` raw violation over ``box`` (:class:`_Box`) on stop-gradient ``rows``
     (K) from working set ``W0`` and the point ``u0`` -> :class:`_Round` (``certified``: the
@@ -781,8 +802,7 @@ def safety_filter(
     mm_rows = _Rows(*(jnp.where(constant, _pick(x, W0_mm[0]), x) for x in f_rows))
     mm = _minmax_phase(mm_rows, qp.u, f_box, W0_mm, qp.certified, rtol, max_rounds)
 
-    live = _take_rows(rows, qp.W)
-    u_qp = _qp_point(qp.group, qp.index, live, _with_box(live, faces), u_nom, box, qp.mu)
+    u_qp = _qp_winner(qp, rows, faces, u_nom, box)
     u = jnp.where(box_ok, box.clip(u_nom), jnp.where(qp.certified, u_qp, mm.u))
 
     # Truthful flags: every unmasked row against the returned u.
