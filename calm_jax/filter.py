@@ -619,21 +619,24 @@ def _qp_winner(qp: _Round, rows, faces, u_nom, box):
     """The QP phase's solution ``qp.u`` with the derivative of its winning closed form on the
     live ``rows``, ``faces``, ``u_nom`` and ``box``. Only a derivative recomputes the closed
     form (a ``custom_jvp``; its value is ``qp.u`` bit for bit): a plain rollout does not pay
-    for it."""
-
-    def closed_form(rows, faces, u_nom, box):
-        live = _take_rows(rows, qp.W)
-        return _qp_point(qp.group, qp.index, live, _with_box(live, faces), u_nom, box, qp.mu)
+    for it. (``qp`` is an argument, not a closure: a closed-over tracer would leak from a
+    rematerialised rollout step.)"""
 
     @jax.custom_jvp
-    def point(rows, faces, u_nom, box):
+    def point(qp, rows, faces, u_nom, box):
         return qp.u
 
     @point.defjvp
     def _jvp(primals, tangents):
-        return qp.u, jax.jvp(closed_form, primals, tangents)[1]
+        qp = primals[0]
 
-    return point(rows, faces, u_nom, box)
+        def closed_form(rows, faces, u_nom, box):
+            live = _take_rows(rows, qp.W)
+            return _qp_point(qp.group, qp.index, live, _with_box(live, faces), u_nom, box, qp.mu)
+
+        return qp.u, jax.jvp(closed_form, primals[1:], tangents[1:])[1]
+
+    return point(qp, rows, faces, u_nom, box)
 
 
 def _minmax_phase(rows, u0, box, W0, skip, rtol, max_rounds):
