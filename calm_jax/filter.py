@@ -544,6 +544,7 @@ class _Round(NamedTuple):
     done: jax.Array  # () the phase has concluded (certified, or the relaxation is infeasible)
     certified: jax.Array  # () its result is exact for ALL rows
     rounds: jax.Array  # () int32
+    anchor: jax.Array  # () int32 min-max: the row that stands in for constant rows (QP: 0)
 
 
 def _norm_slack(rows, u, rtol):
@@ -575,18 +576,20 @@ def _swap(s: _Round):
     return _top(key, k)
 
 
-def _rounds(solve, args, init, max_rounds):
-    """``solve(args, state, W)`` on ``init.W``, then on swapped working sets, while not done.
-    Under ``vmap`` each round runs on the instances still in the loop only
-    (:func:`calm_jax.lanes.while_live`), and not at all when every instance starts done."""
+def _rounds(solve, first, args, init, max_rounds):
+    """``solve(args, state, W)`` on the working set ``first(args, init)``, then on swapped
+    working sets, while not done. Under ``vmap`` each round (the first working set's choice
+    included) runs on the instances still in the loop only (:func:`calm_jax.lanes.while_live`),
+    and not at all when every instance starts done."""
     return while_live(lambda s: ~s.done & (s.rounds < max_rounds),
-                      lambda a, s: solve(a, s, jnp.where(s.rounds == 0, s.W, _swap(s))),
+                      lambda a, s: solve(a, s, jnp.where(s.rounds == 0, first(a, s), _swap(s))),
                       args, init)
 
 
-def _qp_phase(rows, faces, u_nom, box, W0, box_ok, rtol, projection_steps, max_rounds):
+def _qp_phase(rows, faces, u_nom, box, k, box_ok, rtol, projection_steps, max_rounds):
     """The QP on stop-gradient ``rows`` (K), box ``box`` (:class:`_Box`) and its normalised
-    face rows ``faces`` (4) from working set ``W0`` -> :class:`_Round`
+    face rows ``faces`` (4) on working sets of ``k`` rows, the first the rows most violated at
+    ``clip(u_nom)`` -> :class:`_Round`
     (``certified``: the optimum of all rows; done and not certified: the relaxation on ``W``
     is infeasible, hence so is the full problem). ``box_ok``: ``clip(u_nom)`` is feasible,
     nothing to do."""
@@ -605,14 +608,17 @@ def _qp_phase(rows, faces, u_nom, box, W0, box_ok, rtol, projection_steps, max_r
         optimal = ~jnp.any(violated)
         done = optimal | jnp.any(violated & _members(W, rows.c.shape[0]))
         return _Round(W, group, index, mu_k, u, s.worst, -slack, violated, s.n_keep, done,
-                      optimal, s.rounds + 1)
+                      optimal, s.rounds + 1, s.anchor)
+
+    def first(a, s):  # s.u is clip(u_nom)
+        return _top(-_norm_slack(a[0], s.u, rtol)[0], k)
 
     K = rows.c.shape[0]
-    init = _Round(W0, zero, zero, jnp.zeros((), u_nom.dtype), box.clip(u_nom),
-                  jnp.zeros((), u_nom.dtype),
+    init = _Round(jnp.zeros((k,), jnp.int32), zero, zero, jnp.zeros((), u_nom.dtype),
+                  box.clip(u_nom), jnp.zeros((), u_nom.dtype),
                   jnp.zeros((K,), u_nom.dtype), jnp.zeros((K,), bool), jnp.asarray(2, jnp.int32),
-                  box_ok, box_ok, zero)
-    return _rounds(solve, (rows, faces, u_nom, box), init, max_rounds)
+                  box_ok, box_ok, zero, zero)
+    return _rounds(solve, first, (rows, faces, u_nom, box), init, max_rounds)
 
 
 def _qp_winner(qp: _Round, rows, faces, u_nom, box):
@@ -639,15 +645,31 @@ def _qp_winner(qp: _Round, rows, faces, u_nom, box):
     return point(qp, rows, faces, u_nom, box)
 
 
-def _minmax_phase(rows, u0, box, W0, skip, rtol, max_rounds):
+def _minmax_phase(rows, u0, box, k, skip, rtol, max_rounds):
     """``min_u max_k`` raw violation over ``box`` (:class:`_Box`) on stop-gradient ``rows``
-    (K) from working set ``W0`` and the point ``u0`` -> :class:`_Round` (``certified``: the
-    minimiser for all rows). ``skip``: nothing to do (the QP phase was certified)."""
+    (K) on working sets of ``k`` rows, the first the rows most violated at the point ``u0`` ->
+    :class:`_Round` (``certified``: the minimiser for all rows). ``skip``: nothing to do (the
+    QP phase was certified).
+
+    A constant row (G = 0, b = 0) only floors the worst violation: any minimiser of the other
+    rows' worst violation minimises it too. The phase sees it as a copy of the row most
+    violated at ``u0`` (a constant would make the minimiser set a plateau, on which a working
+    set can cycle)."""
     K = rows.c.shape[0]
     zero = jnp.zeros((), jnp.int32)
 
+    def constant(rows):
+        return (rows.g_norm == 0) & (rows.b == 0)
+
+    def first(a, s):  # s.u is u0
+        rows = a[0]
+        return _top(jnp.where(constant(rows), -jnp.inf,
+                              -_norm_slack(rows, s.u, rtol)[0] * rows.scale), k)
+
     def solve(a, s, W):
         rows, box = a
+        anchor = jnp.where(s.rounds == 0, W[0], s.anchor)
+        rows = _Rows(*(jnp.where(constant(rows), _pick(x, anchor), x) for x in rows))
         f_u = jnp.zeros((2,), rows.c.dtype)  # (the QP cost does not enter the min-max ranks)
         rw = _take_rows(rows, W)
         common = rw.scale / jnp.max(rw.scale)
@@ -669,12 +691,12 @@ def _minmax_phase(rows, u0, box, W0, skip, rtol, max_rounds):
         better = done | (worst < s.worst)
         return _Round(W, group, index, s.mu, jnp.where(better, u, s.u),
                       jnp.where(better, worst, s.worst), raw, violated, n_keep, done, done,
-                      s.rounds + 1)
+                      s.rounds + 1, anchor)
 
-    init = _Round(W0, zero, zero, jnp.zeros((), u0.dtype), u0, jnp.asarray(jnp.inf, u0.dtype),
-                  jnp.zeros((K,), u0.dtype),
-                  jnp.zeros((K,), bool), zero, skip, skip, zero)
-    return _rounds(solve, (rows, box), init, max_rounds)
+    init = _Round(jnp.zeros((k,), jnp.int32), zero, zero, jnp.zeros((), u0.dtype), u0,
+                  jnp.asarray(jnp.inf, u0.dtype), jnp.zeros((K,), u0.dtype),
+                  jnp.zeros((K,), bool), zero, skip, skip, zero, zero)
+    return _rounds(solve, first, (rows, box), init, max_rounds)
 
 
 def _as_box(box, dtype):
@@ -793,17 +815,9 @@ def safety_filter(
     u_box = f_box.clip(f_u)
     slack0 = _norm_slack(f_rows, u_box, rtol)[0]
     box_ok = jnp.all(slack0 >= 0)  # clip(u_nom) minimises over the box: then it is the optimum
-    W0 = _top(-slack0, k)  # the rows most violated at clip(u_nom)
-    qp = _qp_phase(f_rows, f_faces, f_u, f_box, W0, box_ok, rtol, projection_steps, max_rounds)
-    # A constant row (G = 0, b = 0) only floors the worst violation: any minimiser of the other
-    # rows' worst violation minimises it too. The min-max phase sees it as a copy of the row most
-    # violated at the QP phase's point (a constant would make the minimiser set a plateau, on
-    # which a working set can cycle).
-    constant = (f_rows.g_norm == 0) & (f_rows.b == 0)
-    raw0 = jnp.where(constant, -jnp.inf, -_norm_slack(f_rows, qp.u, rtol)[0] * f_rows.scale)
-    W0_mm = _top(raw0, min(n_rows, k + MINMAX_EXTRA))
-    mm_rows = _Rows(*(jnp.where(constant, _pick(x, W0_mm[0]), x) for x in f_rows))
-    mm = _minmax_phase(mm_rows, qp.u, f_box, W0_mm, qp.certified, rtol, max_rounds)
+    qp = _qp_phase(f_rows, f_faces, f_u, f_box, k, box_ok, rtol, projection_steps, max_rounds)
+    mm = _minmax_phase(f_rows, qp.u, f_box, min(n_rows, k + MINMAX_EXTRA), qp.certified, rtol,
+                       max_rounds)
 
     u_qp = _qp_winner(qp, rows, faces, u_nom, box)
     u = jnp.where(box_ok, box.clip(u_nom), jnp.where(qp.certified, u_qp, mm.u))
