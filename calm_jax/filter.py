@@ -47,9 +47,9 @@ checks all K rows at the result (O(K)), and, while some row is violated, swaps t
 violated rows in for rows that are inactive at the current solution (the two tightest rows of
 W stay: at most two are active at a 2-D optimum). The dropped rows were inactive, so the new
 relaxation's optimum costs strictly more than the old one: no working set repeats, and the loop
-ends at the full optimum (a ``lax.while_loop``; under ``vmap`` a batch runs as many rounds as
-its slowest instance needs, usually one). If the relaxation itself is infeasible, so is the
-full problem.
+ends at the full optimum (a :func:`calm_jax.lanes.while_live` loop: under ``vmap`` each round,
+the first included, runs only on the instances that still need it). If the relaxation itself
+is infeasible, so is the full problem.
 
 **Infeasible problems** return the exact minimiser of the worst raw violation
 ``max_k (c_k - G_k . u + b_k ||u||)`` over the box (DESIGN section 4), again on a working set

@@ -150,8 +150,10 @@ def test_clustered_instances_match_references(cone):
 
 def test_scalar_box_equals_its_array():
     """A half-width v and the array [[-v, -v], [v, v]] give bit-identical results (float64,
-    batched; float32, one at a time) and gradients (float64). (The shapes of other tests'
-    programs: nothing new to compile but the gradients in a box.)"""
+    batched; float32, one at a time) and gradients equal to rounding (float64: the derivative
+    is a custom_jvp's, compiled per box form, where XLA may round a sum's last bit
+    differently). (The shapes of other tests' programs: nothing new to compile but the
+    gradients in a box.)"""
     rng = np.random.default_rng(40)
     sym = np.array([[-1.0, -1.0], [1.0, 1.0]])
 
@@ -172,7 +174,7 @@ def test_scalar_box_equals_its_array():
     (g_s, f_s), (g_b, f_b) = (_grads(*_args(_batch(i))) for i in (small, [boxed(i) for i in small]))
     assert np.array_equal(f_s, f_b)
     for x, y in zip(g_s, g_b, strict=True):  # u_nom, G, c, b
-        assert np.array_equal(np.asarray(x), np.asarray(y))
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-12)
 
 
 @st.composite
