@@ -809,8 +809,9 @@ def safety_filter(
     faces = _normalise(*(jnp.asarray(g, dtype) for g in _BOX_G.T), box.face_c(),
                        jnp.zeros((4,), dtype))
 
-    # The phases run on stop-gradient copies; the QP winner is then recomputed from its closed
-    # form on the live rows, so derivatives are those of the winning closed form.
+    # The phases run on stop-gradient copies; under differentiation the QP winner is recomputed
+    # from its closed form on the live rows (_qp_winner), so derivatives are those of the
+    # winning closed form.
     f_rows, f_faces, f_u, f_box = jax.lax.stop_gradient((rows, faces, u_nom, box))
     u_box = f_box.clip(f_u)
     slack0 = _norm_slack(f_rows, u_box, rtol)[0]

@@ -7,7 +7,8 @@ work (the filter's extra working-set rounds, its infeasible phase) most of that 
 ``jax.custom_batching.custom_vmap``) gathers the live lanes of each iteration into chunks of
 :data:`CHUNK`, runs the body on those chunks only and scatters the results back. A batch then
 pays in proportion to the lanes that loop, not to its size. Every lane sees exactly the
-iterations it would see alone.
+iterations it would see alone. With several devices the lanes are compacted within each
+device's block of the batch (:func:`_grouped`), so a batch split over devices stays split.
 
 Derivatives: the loop carries none (custom_vmap has no reverse mode); give it stop-gradient
 inputs and use its outputs as constants, as the filter does.
