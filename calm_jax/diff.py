@@ -63,10 +63,8 @@ def batch_metrics(theta, worlds, tables, params: RunParams, st: Static) -> dict:
     """Per-run metrics (batched params) under theta; differentiable w.r.t. theta."""
     st = dataclasses.replace(st, early_exit=False)  # reverse mode needs the fixed-length scan
 
-    def one(p):
-        return rollout(worlds, tables, apply_theta(p, theta, st.dt), st)[0]
-
-    return jax.vmap(one)(params)
+    batch = jax.vmap(lambda p: apply_theta(p, theta, st.dt))(params)
+    return rollout(worlds, tables, batch, st)[0]
 
 
 def surrogate_loss(theta, worlds, tables, params: RunParams, st: Static,

@@ -1,6 +1,6 @@
-"""A run over the horizon: :func:`calm_jax.step.step` in a ``lax.scan`` (or an early-exit
-loop of scanned blocks), the running statistics updated each step, and ``jit(vmap(...))`` over
-a batch of runs (:func:`batch_rollout`).
+"""A batch of runs over the horizon: :func:`calm_jax.step.step` vmapped over the runs inside a
+``lax.scan`` (or an early-exit loop of scanned blocks), the running statistics updated each
+step, jitted per static signature (:func:`batch_rollout`).
 
 Everything a sweep varies (robot variant, noise, gamma, supervisor, seed, world index) is an
 array leaf of :class:`calm_jax.params.RunParams`; only shapes and a few switches in
@@ -44,31 +44,56 @@ def record(tr: Transition) -> dict:
                 **{k: getattr(tr.control, k) for k in RECORD_FIELDS})
 
 
-def rollout(worlds: World, tables: LipschitzTables, p: RunParams, st: Static):
-    """Scan one run over the horizon; worlds/tables stacked (W, ...). -> (metrics, records)."""
-    world = tree.take(worlds, p.world_index)
-    key = jax.random.fold_in(jax.random.key(0), p.seed)
-    ok = params_finite(p) & ~jnp.isnan(p.perception.noise_trunc)
-    state = init_state(world, p, st, done=~ok)
-    init = (state, run_stats.init_stats(state.x, ok))
+def _where_runs(cond, new, old):
+    """``where(cond, new, old)`` run by run, over pytrees with a leading batch axis B;
+    ``cond`` ``(B,)``."""
+    return jax.tree.map(lambda n, o: jnp.where(cond.reshape(cond.shape + (1,) * (n.ndim - 1)),
+                                               n, o), new, old)
 
-    def body(c):
+
+def rollout(worlds: World, tables: LipschitzTables, p: RunParams, st: Static):
+    """A batch of runs ``p`` (leading axis B) over the horizon; worlds/tables stacked
+    (W, ...). -> (metrics, records), each with a leading axis B (records ``(B, T, ...)``).
+
+    The loops are outside and the step is vmapped inside (``scan(vmap(step))``, equal to
+    ``vmap(scan(step))`` run by run): the step is batched once, not again by each loop's
+    batching rule. The early-exit loop runs while any run is going and freezes the others,
+    as a vmapped ``while_loop`` does."""
+    world = jax.vmap(tree.take, in_axes=(None, 0))(worlds, p.world_index)
+    key = jax.vmap(lambda seed: jax.random.fold_in(jax.random.key(0), seed))(p.seed)
+
+    def init_one(world, p):
+        ok = params_finite(p) & ~jnp.isnan(p.perception.noise_trunc)
+        state = init_state(world, p, st, done=~ok)
+        return state, run_stats.init_stats(state.x, ok)
+
+    def body_one(c, key, world, tables, p):
         s, r = c
         s, tr = step(s, key, world, tables, p, st)
         return (s, run_stats.update(r, tr, world, st)), (record(tr) if st.record else None)
 
     # checkpointed step: reverse mode keeps only the carry per step (no cost without AD)
-    body = jax.checkpoint(body)
+    v_body = jax.checkpoint(jax.vmap(body_one, in_axes=(0, 0, 0, None, 0)))
+
+    def body(c):
+        return v_body(c, key, world, tables, p)
+
+    init = jax.vmap(init_one)(world, p)
+    v_metrics = jax.vmap(lambda r, s, world, p: run_stats.metrics(r, s, world, p, st))
     if st.record or not st.early_exit:
         (s, r), recs = jax.lax.scan(lambda c, _: body(c), init, None, length=st.n_steps)
-        return run_stats.metrics(r, s, world, p, st), recs
+        return v_metrics(r, s, world, p), jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), recs)
+
+    def going(c):
+        return (c[0].t < st.n_steps) & ~c[0].done
 
     def block(c):
-        return jax.lax.scan(lambda c, _: (body(c)[0], None), c, None, length=EXIT_BLOCK)[0]
+        new = jax.lax.scan(lambda c, _: (body(c)[0], None), c, None, length=EXIT_BLOCK)[0]
+        return _where_runs(going(c), new, c)
 
-    s, r = jax.lax.while_loop(lambda c: (c[0].t < st.n_steps) & ~c[0].done, block, init)
-    r = run_stats.finish_frozen(r, s, world, st)
-    return run_stats.metrics(r, s, world, p, st), None
+    s, r = jax.lax.while_loop(lambda c: jnp.any(going(c)), block, init)
+    r = jax.vmap(lambda r, s, world: run_stats.finish_frozen(r, s, world, st))(r, s, world)
+    return v_metrics(r, s, world, p), None
 
 
 TRACES = {"batch_rollout": 0}
@@ -86,11 +111,9 @@ def batch_rollout(st: Static):
     soon as its own runs are done. Tile j holds runs j, j + k, j + 2k, ... Results do not
     depend on the tiling."""
 
-    def one(w, t, p):
+    def run(w, t, p):
         TRACES["batch_rollout"] += 1  # Python side effect: runs once per trace only
         return rollout(w, t, p, st)
-
-    run = jax.vmap(one, in_axes=(None, None, 0))
 
     def batched(w, t, p):
         n = jax.tree.leaves(p)[0].shape[0]
