@@ -24,7 +24,7 @@ from calm_jax.filter import safety_filter
 from calm_jax.results import check_output_dir, write_json
 from calm_jax.rollout import batch_rollout
 from calm_jax.runtime import peak_rss_mib
-from calm_jax.sharding import stack_params
+from calm_jax.sharding import shard_runs, stack_params
 
 
 def _timed(fn, *args, repeats: int):
@@ -70,7 +70,7 @@ def bench_filter(k: int, batch: int, repeats: int) -> dict:
 
     fn = jax.jit(jax.vmap(solve))
     for name, b in (("b0", None), ("b_pos", jnp.asarray(rng.uniform(0, 0.3, (batch, k))))):
-        args = (u_nom, G, c) + (() if b is None else (b,))
+        args = shard_runs((u_nom, G, c) + (() if b is None else (b,)))  # as the rollout's
         t0 = time.perf_counter()
         compiled = fn.lower(*args).compile()
         out[f"{name}_compile_s"] = time.perf_counter() - t0
@@ -95,8 +95,8 @@ def bench_cbfpy(batch: int, repeats: int, k: int = 2) -> dict | None:
     th = rng.uniform(0, 2 * np.pi, k)
     G = np.stack([np.cos(th), np.sin(th)], -1)
     offset = rng.uniform(0.0, 1.0, k)
-    z = jnp.asarray(rng.uniform(-1.5, 1.5, (batch, 2)))
-    u_nom = jnp.asarray(rng.uniform(-1, 1, (batch, 2)))
+    # (both batches split over the devices as the rollout's: each solver gets all of them)
+    z, u_nom = shard_runs((rng.uniform(-1.5, 1.5, (batch, 2)), rng.uniform(-1, 1, (batch, 2))))
     Gj, offj = jnp.asarray(G, z.dtype), jnp.asarray(offset, z.dtype)
 
     class _Config(CBFConfig):  # single integrator, K affine barriers h(z) = G z + offset
@@ -204,7 +204,8 @@ def main(argv=None) -> None:
                   f"{r['run_s']:>9.3f}{r['robot_steps_per_s'] / 1e6:>11.3f}"
                   f"{r['peak_rss_mib']:>10.0f}", flush=True)
     if a.filter_k:
-        print(f"\nfilter alone, batch {a.filter_batch}, working set 4:")
+        print(f"\nfilter alone, batch {a.filter_batch}, working set 4, split over "
+              f"{jax.device_count()} device(s) as the rollout's batch:")
         print(f"{'K':>4}{'b=0 M solves/s':>16}{'b>0 M solves/s':>16}")
         for k in (int(x) for x in a.filter_k.split(",")):
             f = bench_filter(k, a.filter_batch, a.repeats)
