@@ -102,8 +102,8 @@ TRACES = {"batch_rollout": 0}
 
 @functools.cache
 def batch_rollout(st: Static):
-    """jit(vmap(rollout)) over runs for one static signature (cached per Static); worlds and
-    tables (stacked over worlds) are shared by the batch.
+    """jit(rollout) over a batch of runs for one static signature (cached per Static); worlds
+    and tables (stacked over worlds) are shared by the batch.
 
     A batch of ``k > 1`` whole tiles of ``st.tile`` runs is scanned tile by tile (each tile
     vmapped, and spread over the devices like the batch): its working set then stays in cache
