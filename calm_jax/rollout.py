@@ -44,13 +44,6 @@ def record(tr: Transition) -> dict:
                 **{k: getattr(tr.control, k) for k in RECORD_FIELDS})
 
 
-def _where_runs(cond, new, old):
-    """``where(cond, new, old)`` run by run, over pytrees with a leading batch axis B;
-    ``cond`` ``(B,)``."""
-    return jax.tree.map(lambda n, o: jnp.where(cond.reshape(cond.shape + (1,) * (n.ndim - 1)),
-                                               n, o), new, old)
-
-
 def rollout(worlds: World, tables: LipschitzTables, p: RunParams, st: Static):
     """A batch of runs ``p`` (leading axis B) over the horizon; worlds/tables stacked
     (W, ...). -> (metrics, records), each with a leading axis B (records ``(B, T, ...)``).
@@ -89,7 +82,7 @@ def rollout(worlds: World, tables: LipschitzTables, p: RunParams, st: Static):
 
     def block(c):
         new = jax.lax.scan(lambda c, _: (body(c)[0], None), c, None, length=EXIT_BLOCK)[0]
-        return _where_runs(going(c), new, c)
+        return tree.where(going(c), new, c)
 
     s, r = jax.lax.while_loop(lambda c: jnp.any(going(c)), block, init)
     r = jax.vmap(lambda r, s, world: run_stats.finish_frozen(r, s, world, st))(r, s, world)

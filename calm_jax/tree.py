@@ -36,5 +36,12 @@ def take(tree: T, i) -> T:
 
 
 def where(cond, new: T, old: T) -> T:
-    """Leafwise ``jnp.where(cond, new, old)`` of two pytrees of one structure."""
-    return jax.tree.map(lambda n, o: jnp.where(cond, n, o), new, old)
+    """Leafwise ``jnp.where(cond, new, old)`` of two pytrees of one structure; ``cond`` is a
+    scalar or has the leaves' leading axes (one condition per run of a batch ``(B,)``)."""
+
+    def pick(n, o):
+        c = cond if jnp.ndim(cond) == 0 else jnp.reshape(
+            cond, jnp.shape(cond) + (1,) * (jnp.ndim(n) - jnp.ndim(cond)))
+        return jnp.where(c, n, o)
+
+    return jax.tree.map(pick, new, old)
