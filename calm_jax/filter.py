@@ -361,31 +361,41 @@ def _pick(x, i):
     return jnp.sum(jnp.where(jnp.arange(x.shape[0]) == i, x, 0.0))
 
 
-RANK_TOP_MAX = 64
-"""Row counts up to this pick their largest entries by pairwise ranks (O(K^2) compares, one
-fusion); larger ones use ``lax.top_k``. On CPU ``lax.top_k`` of 5 of 12 rows is a full sort:
-1.7 us per robot-step, 40 % of the filter's cost in the Gap R2 rollout."""
-
-
 def _top(key, k):
     """Indices of the ``k`` largest entries of ``key`` ``(K,)``, largest first, ties to the
-    lower index (as ``lax.top_k``); -> ``(k,)`` int32."""
+    lower index (as ``lax.top_k``; NaN counts as -inf); -> ``(k,)`` int32.
+
+    Each entry is packed into one integer, its order-preserving float bits above its reversed
+    index, and ``k`` successive maxima (each below the last) read the winners off: O(k K) work
+    in ``k`` reductions. (``lax.top_k`` is a full sort on CPU; pairwise ranks cost O(K^2).)
+    A float32 key keeps all its bits (an int64 pack when x64 is on); otherwise the key's lowest
+    ``bit_length(K - 1)`` bits give way to the index, so keys that close tie."""
     n = key.shape[0]
-    if n > RANK_TOP_MAX:
-        return jax.lax.top_k(key, k)[1].astype(jnp.int32)
     key = jnp.where(jnp.isnan(key), -jnp.inf, key)
-    i = np.arange(n)
-    ahead = (key[None, :] > key[:, None]) | ((key[None, :] == key[:, None])
-                                              & (i[None, :] < i[:, None]))
-    rank = jnp.sum(ahead, 1)  # (K,) position of each row in descending order
-    at = rank[None, :] == np.arange(k)[:, None]  # (k, K)
-    return jnp.sum(jnp.where(at, i[None, :], 0), 1).astype(jnp.int32)
+    n_bits = max(int(n - 1).bit_length(), 1)
+    int_t = _INT[key.dtype.itemsize]
+    bits = jax.lax.bitcast_convert_type(key, int_t)
+    bits = jnp.where(bits < 0, bits ^ jnp.iinfo(int_t).max, bits)  # signed floats in order
+    reverse = (n - 1 - jnp.arange(n)).astype(int_t)
+    wide = _INT[8] if jax.config.jax_enable_x64 else int_t
+    if wide != int_t:
+        packed = (bits.astype(wide) << n_bits) | reverse.astype(wide)
+    else:
+        packed = ((bits >> n_bits) << n_bits) | reverse
+    floor = jnp.iinfo(packed.dtype).min
+    picks, last = [], None
+    for _ in range(k):
+        last = jnp.max(packed if last is None else jnp.where(packed < last, packed, floor))
+        picks.append(last)
+    mask = (1 << n_bits) - 1
+    return (n - 1 - (jnp.stack(picks) & mask)).astype(jnp.int32)
 
 
 def _take_rows(rows, W):
-    """Rows ``W`` (``(k,)`` int) of ``rows`` (fields ``(K,)``) by one-hot sums (no gather)."""
-    hot = W[:, None] == jnp.arange(rows.c.shape[0])[None, :]
-    return _Rows(*(jnp.sum(jnp.where(hot, x[None, :], 0.0), 1) for x in rows))
+    """Rows ``W`` (``(k,)`` int) of ``rows`` (fields ``(K,)``): one gather of the fields
+    stacked ``(K, 6)``."""
+    picked = jnp.stack(rows, -1)[W]
+    return _Rows(*(picked[:, f] for f in range(len(rows))))
 
 
 def _with_box(rows, faces):
