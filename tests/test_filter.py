@@ -746,6 +746,19 @@ def test_ranked_top_rows_match_lax_top_k(n, data):
     k = data.draw(st.integers(1, n))
     expected = jax.lax.top_k(jnp.asarray(np.where(np.isnan(key), -np.inf, key)), k)[1]
     np.testing.assert_array_equal(_top(jnp.asarray(key), k), expected)
+    # float32 keys (the rollout's) keep every bit: one ulp apart is not a tie
+    key32 = jnp.asarray(np.where(np.isnan(key), -np.inf, key), jnp.float32)
+    np.testing.assert_array_equal(_top(key32, k), jax.lax.top_k(key32, k)[1])
+
+
+def test_top_rows_order_float32_keys_one_ulp_apart():
+    from calm_jax.filter import _top
+
+    key = np.full(12, 1.0, np.float32)
+    key[7] = np.nextafter(np.float32(1.0), np.float32(2.0))
+    key[3] = np.nextafter(np.float32(1.0), np.float32(0.0))
+    np.testing.assert_array_equal(_top(jnp.asarray(key), 12),
+                                  [7, 0, 1, 2, 4, 5, 6, 8, 9, 10, 11, 3])
 
 
 def test_constraint_slack():
