@@ -686,8 +686,10 @@ def _minmax_phase(rows, u0, box, k, skip, rtol, max_rounds):
         groups = _minmax_candidates((rw.gx * common, rw.gy * common, rw.c * common,
                                      rw.b * common), box)
         # one flat array: one evaluation to trace and compile (this phase runs rarely)
-        cx = jnp.concatenate([jnp.ravel(g[0]) for g in groups])
-        cy = jnp.concatenate([jnp.ravel(g[1]) for g in groups])
+        # (as one complex array: XLA on CPU computes both coordinates in one pass, where two
+        # real arrays would each recompute the candidates' shared intermediates)
+        z = jnp.concatenate([jnp.ravel(jax.lax.complex(*g)) for g in groups])
+        cx, cy = jnp.real(z), jnp.imag(z)
         group, index = _select([(cx, cy)], rw, f_u, box, rtol, minmax=True)
         u = box.clip(_take_candidate(cx, cy, index))
         slack, tol = _norm_slack(rows, u, rtol)
