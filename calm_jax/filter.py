@@ -256,7 +256,9 @@ def _shrink_path(mu, row, ux, uy):
     wx, wy = ux + mu * row.gx, uy + mu * row.gy
     norm_w = norm2(wx, wy)
     nz = norm_w > 0
-    along = _safe_div(row.gx * wx + row.gy * wy, norm_w, nz)  # G . w / |w|
+    # G . w / |w|; at w = 0 its right limit |G| (w = delta G just beyond), so that the slope
+    # below is right there too (else Newton stalls at u_nom = 0 on a half-plane)
+    along = jnp.where(nz, _safe_div(row.gx * wx + row.gy * wy, norm_w, nz), row.g_norm)
     radius = jnp.maximum(norm_w - mu * row.b, 0.0)  # ||u(mu)||
     phi = radius * (along - row.b) - row.c
     # Where u(mu) = 0 (|w| <= mu b) phi is flat; the right-limit slope is used there instead,

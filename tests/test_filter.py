@@ -618,6 +618,12 @@ def test_known_answers():
     # cone with u_nom = 0 (no nominal direction): min ||u|| s.t. u_0 - ||u||/2 >= 1/2 -> (1, 0)
     out = _solve([0.0, 0.0], [[1.0, 0.0]], [0.5], 3.0, [0.5])
     np.testing.assert_allclose(out.u, [1.0, 0.0], atol=1e-9)
+    # half-plane with u_nom = 0: the projection (the multiplier's Newton step starts at w = 0)
+    out = _solve([0.0, 0.0], [[1.0, 0.0]], [0.5], 1.0)
+    np.testing.assert_allclose(out.u, [0.5, 0.0], atol=1e-12)
+    # ... and where u_nom + mu G passes through 0 on the way: u_nom = (-0.5, 0), u_0 >= 0.5
+    out = _solve([-0.5, 0.0], [[2.0, 0.0]], [1.0], 1.0)
+    np.testing.assert_allclose(out.u, [0.5, 0.0], atol=1e-12)
     # disc ||u|| <= 1 (G = 0, b = 1, c = -1): radial projection
     out = _solve([3.0, 4.0], [[0.0, 0.0]], [-1.0], 10.0, [1.0])
     np.testing.assert_allclose(out.u, [0.6, 0.8], atol=1e-9)
