@@ -780,6 +780,8 @@ def safety_filter(
         (``sqrt(2) v`` for a half-width ``v``; rows become half-planes
         ``G_k u >= c_k + b_k r``), and ``feasible``/``violation`` refer to those half-planes.
       projection_steps: static; Newton steps of each single-row projection (candidate 3).
+        Half-plane rows (``b`` None, or ``norm_bound="conservative"``) take one, which is
+        exact for them.
 
     Returns:
       :class:`FilterResult` (``u`` ``(2,)``; scalars ``feasible``, ``violation``, ``active``,
@@ -787,6 +789,8 @@ def safety_filter(
       violation over the box and ``feasible`` is False.
     """
     _check_static(working_set, norm_bound, projection_steps, max_rounds)
+    if b is None or norm_bound == "conservative":  # half-planes: phi is linear in mu
+        projection_steps = 1
     # (bounds given as a nested list or tuple take the other operands' dtype, as a Python float)
     operands = ((u_nom, G, c) + (() if isinstance(box, list | tuple) else (box,))
                 + (() if b is None else (b,)))
