@@ -370,8 +370,10 @@ def _top(key, k):
     Each entry is packed into one integer, its order-preserving float bits above its reversed
     index, and ``k`` successive maxima (each below the last) read the winners off: O(k K) work
     in ``k`` reductions. (``lax.top_k`` is a full sort on CPU; pairwise ranks cost O(K^2).)
-    A float32 key keeps all its bits (an int64 pack when x64 is on); otherwise the key's lowest
-    ``bit_length(K - 1)`` bits give way to the index, so keys that close tie."""
+    With x64 on, a float32 key keeps all its bits (an int64 pack). Otherwise (float64 keys;
+    float32 keys without x64, as in the rollout) the key's lowest ``bit_length(K - 1)`` bits
+    give way to the index, so keys that close tie (to the lower index). Either way the result
+    stays exact: a working set is only a first guess, and every row is checked."""
     n = key.shape[0]
     key = jnp.where(jnp.isnan(key), -jnp.inf, key)
     n_bits = max(int(n - 1).bit_length(), 1)

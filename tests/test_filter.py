@@ -752,7 +752,7 @@ def test_ranked_top_rows_match_lax_top_k(n, data):
     k = data.draw(st.integers(1, n))
     expected = jax.lax.top_k(jnp.asarray(np.where(np.isnan(key), -np.inf, key)), k)[1]
     np.testing.assert_array_equal(_top(jnp.asarray(key), k), expected)
-    # float32 keys (the rollout's) keep every bit: one ulp apart is not a tie
+    # float32 keys keep every bit under x64 (the suite's setting): one ulp apart is no tie
     key32 = jnp.asarray(np.where(np.isnan(key), -np.inf, key), jnp.float32)
     np.testing.assert_array_equal(_top(key32, k), jax.lax.top_k(key32, k)[1])
 
