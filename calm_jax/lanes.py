@@ -59,9 +59,9 @@ def _grouped(live, body, args, s, n):
     gathers, the scatters and the body are batched over the blocks (the body by a nested
     ``vmap``, traced once): the loops carry the whole ``(n, ...)`` state, so no loop is
     re-batched (which would trace the body again per loop level)."""
-    groups = jax.device_count()
-    if n % groups:
-        groups = 1
+    # (inside shard_map, a program per device: its lanes are all local)
+    manual = jax.sharding.get_abstract_mesh().manual_axes
+    groups = 1 if manual or n % jax.device_count() else jax.device_count()
     m = n // groups
     chunk = min(m, CHUNK)
     v_live, v_body = jax.vmap(live), jax.vmap(jax.vmap(body))
