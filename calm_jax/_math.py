@@ -1,5 +1,6 @@
 """Square roots and norms whose values are exact and whose gradients stay finite at zero
-(the double-where trick), so no NaN escapes a gradient through the rollout.
+(the double-where trick), so no NaN escapes a gradient through the rollout; float min/max
+reductions as integer reductions that fuse with their producers on CPU.
 
 Why 2-vectors are written as components everywhere in calm_jax: on CPU, XLA lowers a
 reduction over a size-2 axis (``jnp.sum(v, -1)``, ``v @ w``, ``jnp.linalg.norm``) to a slow
@@ -7,6 +8,7 @@ library call, while ``v[0] * w[0] + v[1] * w[1]`` fuses with its neighbours. Mod
 "components" where they rely on this.
 """
 
+import jax
 import jax.numpy as jnp
 
 TINY_SQUARE = 1e-30
@@ -46,3 +48,33 @@ def value_at_min(key, value):
     plain min-reductions: ``argmin`` is a slow serial reduce on CPU."""
     at_min = key == jnp.min(key, axis=-1, keepdims=True)
     return jnp.min(jnp.where(at_min, value, jnp.inf), axis=-1)
+
+
+INT_OF_WIDTH = {4: jnp.int32, 8: jnp.int64}
+"""The signed integer type of each float width (bytes)."""
+
+
+def ordered_bits(x):
+    """The bits of float ``x`` as a signed integer of its width that orders as ``x`` does
+    (negative floats' magnitude bits flipped; the map is its own inverse)."""
+    bits = jax.lax.bitcast_convert_type(x, INT_OF_WIDTH[x.dtype.itemsize])
+    return jnp.where(bits < 0, bits ^ jnp.iinfo(bits.dtype).max, bits)
+
+
+def _from_ordered_bits(bits, dtype):
+    return jax.lax.bitcast_convert_type(
+        jnp.where(bits < 0, bits ^ jnp.iinfo(bits.dtype).max, bits), dtype)
+
+
+def fused_min(x, axis=None):
+    """``jnp.min(x, axis)`` of a float array, as an integer min of :func:`ordered_bits`: the
+    same value (a NaN anywhere gives NaN; -0.0 counts below +0.0; a subnormal is kept, where
+    XLA's CPU float reduction flushes it to zero).
+
+    Why: XLA on CPU hands float min/max reductions to a library call that takes no fused
+    producers, so every producer is written out first (the ``sigma*`` ring: 11 kernels, 1.9x
+    slower alone than the one integer reduction)."""
+    floor = jnp.iinfo(INT_OF_WIDTH[x.dtype.itemsize]).min  # maps back to a NaN
+    return _from_ordered_bits(jnp.min(jnp.where(jnp.isnan(x), floor, ordered_bits(x)),
+                                      axis=axis), x.dtype)
+
