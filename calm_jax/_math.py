@@ -54,16 +54,20 @@ INT_OF_WIDTH = {4: jnp.int32, 8: jnp.int64}
 """The signed integer type of each float width (bytes)."""
 
 
-def ordered_bits(x):
-    """The bits of float ``x`` as a signed integer of its width that orders as ``x`` does
-    (negative floats' magnitude bits flipped; the map is its own inverse)."""
-    bits = jax.lax.bitcast_convert_type(x, INT_OF_WIDTH[x.dtype.itemsize])
+def _flip_negative(bits):
+    """Flip the magnitude bits of negative integers (its own inverse)."""
     return jnp.where(bits < 0, bits ^ jnp.iinfo(bits.dtype).max, bits)
 
 
+def ordered_bits(x):
+    """The bits of float ``x`` as a signed integer of its width that orders as ``x`` does
+    (negative floats' magnitude bits flipped)."""
+    return _flip_negative(jax.lax.bitcast_convert_type(x, INT_OF_WIDTH[x.dtype.itemsize]))
+
+
 def _from_ordered_bits(bits, dtype):
-    return jax.lax.bitcast_convert_type(
-        jnp.where(bits < 0, bits ^ jnp.iinfo(bits.dtype).max, bits), dtype)
+    """The float whose :func:`ordered_bits` are ``bits``."""
+    return jax.lax.bitcast_convert_type(_flip_negative(bits), dtype)
 
 
 def fused_min(x, axis=None):
