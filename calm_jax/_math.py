@@ -8,6 +8,8 @@ library call, while ``v[0] * w[0] + v[1] * w[1]`` fuses with its neighbours. Mod
 "components" where they rely on this.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -70,10 +72,11 @@ def _from_ordered_bits(bits, dtype):
     return jax.lax.bitcast_convert_type(_flip_negative(bits), dtype)
 
 
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
 def fused_min(x, axis=None):
     """``jnp.min(x, axis)`` of a float array, as an integer min of :func:`ordered_bits`: the
     same value (a NaN anywhere gives NaN; -0.0 counts below +0.0; a subnormal is kept, where
-    XLA's CPU float reduction flushes it to zero).
+    XLA's CPU float reduction flushes it to zero) and the same derivative (``jnp.min``'s).
 
     Why: XLA on CPU hands float min/max reductions to a library call that takes no fused
     producers, so every producer is written out first (the ``sigma*`` ring: 11 kernels, 1.9x
@@ -82,3 +85,9 @@ def fused_min(x, axis=None):
     return _from_ordered_bits(jnp.min(jnp.where(jnp.isnan(x), floor, ordered_bits(x)),
                                       axis=axis), x.dtype)
 
+
+@fused_min.defjvp
+def _fused_min_jvp(axis, primals, tangents):
+    # (the integer bits carry no derivative: jnp.min's, computed only under differentiation)
+    return (fused_min(primals[0], axis),
+            jax.jvp(functools.partial(jnp.min, axis=axis), primals, tangents)[1])

@@ -32,3 +32,16 @@ def test_ordered_bits_order_as_floats(x):
     i, j = np.meshgrid(np.arange(16), np.arange(16))
     strictly = x[i] < x[j]
     assert np.all(bits[i][strictly] < bits[j][strictly])
+
+
+def test_fused_min_has_jnp_min_gradient():
+    """The sigma* ring is differentiated through (tests/test_diff.py): the derivative is
+    jnp.min's, ties included."""
+    import jax
+
+    x = jnp.asarray([[3.0, 1.0, 2.0, 1.0], [0.5, 4.0, -1.0, 7.0]])
+    for axis in (None, 0, 1):
+        def f(x, red, axis=axis):
+            return jnp.sum(jnp.sin(red(x * x, axis=axis)))
+        np.testing.assert_array_equal(np.asarray(jax.grad(f)(x, fused_min)),
+                                      np.asarray(jax.grad(f)(x, jnp.min)))
