@@ -1,5 +1,6 @@
 """Square roots and norms whose values are exact and whose gradients stay finite at zero
-(the double-where trick), so no NaN escapes a gradient through the rollout.
+(the double-where trick), so no NaN escapes a gradient through the rollout; float min/max
+reductions as integer reductions that fuse with their producers on CPU.
 
 Why 2-vectors are written as components everywhere in calm_jax: on CPU, XLA lowers a
 reduction over a size-2 axis (``jnp.sum(v, -1)``, ``v @ w``, ``jnp.linalg.norm``) to a slow
@@ -7,6 +8,9 @@ library call, while ``v[0] * w[0] + v[1] * w[1]`` fuses with its neighbours. Mod
 "components" where they rely on this.
 """
 
+import functools
+
+import jax
 import jax.numpy as jnp
 
 TINY_SQUARE = 1e-30
@@ -46,3 +50,44 @@ def value_at_min(key, value):
     plain min-reductions: ``argmin`` is a slow serial reduce on CPU."""
     at_min = key == jnp.min(key, axis=-1, keepdims=True)
     return jnp.min(jnp.where(at_min, value, jnp.inf), axis=-1)
+
+
+INT_OF_WIDTH = {4: jnp.int32, 8: jnp.int64}
+"""The signed integer type of each float width (bytes)."""
+
+
+def _flip_negative(bits):
+    """Flip the magnitude bits of negative integers (its own inverse)."""
+    return jnp.where(bits < 0, bits ^ jnp.iinfo(bits.dtype).max, bits)
+
+
+def ordered_bits(x):
+    """The bits of float ``x`` as a signed integer of its width that orders as ``x`` does
+    (negative floats' magnitude bits flipped)."""
+    return _flip_negative(jax.lax.bitcast_convert_type(x, INT_OF_WIDTH[x.dtype.itemsize]))
+
+
+def _from_ordered_bits(bits, dtype):
+    """The float whose :func:`ordered_bits` are ``bits``."""
+    return jax.lax.bitcast_convert_type(_flip_negative(bits), dtype)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def fused_min(x, axis=None):
+    """``jnp.min(x, axis)`` of a float array, as an integer min of :func:`ordered_bits`: the
+    same value (a NaN anywhere gives NaN; -0.0 counts below +0.0; a subnormal is kept, where
+    XLA's CPU float reduction flushes it to zero) and the same derivative (``jnp.min``'s).
+
+    Why: XLA on CPU hands float min/max reductions to a library call that takes no fused
+    producers, so every producer is written out first (the ``sigma*`` ring: 11 kernels, 1.9x
+    slower alone than the one integer reduction)."""
+    floor = jnp.iinfo(INT_OF_WIDTH[x.dtype.itemsize]).min  # maps back to a NaN
+    return _from_ordered_bits(jnp.min(jnp.where(jnp.isnan(x), floor, ordered_bits(x)),
+                                      axis=axis), x.dtype)
+
+
+@fused_min.defjvp
+def _fused_min_jvp(axis, primals, tangents):
+    # (the integer bits carry no derivative: jnp.min's, computed only under differentiation)
+    return (fused_min(primals[0], axis),
+            jax.jvp(functools.partial(jnp.min, axis=axis), primals, tangents)[1])

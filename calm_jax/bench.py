@@ -24,7 +24,7 @@ from calm_jax.filter import safety_filter
 from calm_jax.results import check_output_dir, write_json
 from calm_jax.rollout import batch_rollout
 from calm_jax.runtime import peak_rss_mib
-from calm_jax.sharding import shard_runs, stack_params
+from calm_jax.sharding import per_device, shard_runs, stack_params
 
 
 def _timed(fn, *args, repeats: int):
@@ -68,9 +68,9 @@ def bench_filter(k: int, batch: int, repeats: int) -> dict:
     def solve(u, g, cc, bb=None):  # b = None: the exact half-plane QP (b known to be zero)
         return safety_filter(u, g, cc, 1.0, bb)  # the rollout's default working set
 
-    fn = jax.jit(jax.vmap(solve))
     for name, b in (("b0", None), ("b_pos", jnp.asarray(rng.uniform(0, 0.3, (batch, k))))):
         args = shard_runs((u_nom, G, c) + (() if b is None else (b,)))  # as the rollout's
+        fn = jax.jit(per_device(jax.vmap(solve), batch, (True,) * len(args)))
         t0 = time.perf_counter()
         compiled = fn.lower(*args).compile()
         out[f"{name}_compile_s"] = time.perf_counter() - t0
@@ -95,7 +95,7 @@ def bench_cbfpy(batch: int, repeats: int, k: int = 2) -> dict | None:
     th = rng.uniform(0, 2 * np.pi, k)
     G = np.stack([np.cos(th), np.sin(th)], -1)
     offset = rng.uniform(0.0, 1.0, k)
-    # (both batches split over the devices as the rollout's: each solver gets all of them)
+    # (both batches split over the devices as the rollout's, each solver one program per device)
     z, u_nom = shard_runs((rng.uniform(-1.5, 1.5, (batch, 2)), rng.uniform(-1, 1, (batch, 2))))
     Gj, offj = jnp.asarray(G, z.dtype), jnp.asarray(offset, z.dtype)
 
@@ -113,14 +113,17 @@ def bench_cbfpy(batch: int, repeats: int, k: int = 2) -> dict | None:
         def h_1(self, z):
             return Gj @ z + offj
 
-    ours = jax.jit(jax.vmap(lambda z, u: safety_filter(u, Gj, -(Gj @ z + offj), 1.0)))
+    def split(fn):  # per device, as the rollout runs its batch
+        return jax.jit(per_device(jax.vmap(fn), batch, (True, True)))
+
+    ours = split(lambda z, u: safety_filter(u, Gj, -(Gj @ z + offj), 1.0))
     res = ours(z, u_nom)
     out = {"K": k, "batch": batch}
     out["calm_jax_solves_per_s"] = batch / _timed(lambda a, b: ours(a, b).u, z, u_nom,
                                                   repeats=repeats)
     for backend in CBFPY_BACKENDS:
         try:
-            theirs = jax.jit(jax.vmap(CBF.from_config(_Config(backend)).safety_filter))
+            theirs = split(CBF.from_config(_Config(backend)).safety_filter)
             u_theirs = np.asarray(theirs(z, u_nom))
         except Exception as e:  # a backend that is not installed
             out[f"cbfpy_{backend}_error"] = f"{type(e).__name__}: {e}"

@@ -75,7 +75,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from calm_jax._math import norm2, safe_norm, safe_sqrt
+from calm_jax._math import INT_OF_WIDTH, norm2, ordered_bits, safe_norm, safe_sqrt
 from calm_jax.lanes import while_live
 
 PROJECTION_STEPS = 16
@@ -336,19 +336,9 @@ def _evaluate(cx, cy, rows, u_nom, box, rtol, offset, n_bits, minmax):
         worst = 1.0 + (jnp.abs(u_nom[0]) + jnp.abs(u_nom[1]) + (reach[0] + reach[1])) ** 2
         cost = (cx - u_nom[0]) ** 2 + (cy - u_nom[1]) ** 2
         rank = jnp.where(feasible, cost, worst + violation)
-    bits = _ordered_bits(rank)
+    bits = ordered_bits(rank)
     # (no ravel: a reshape of the candidates splits the fusion and costs several times more)
     return jnp.min(((bits >> n_bits) << n_bits) | _flat_index(cx.shape, bits.dtype, offset))
-
-
-_INT = {4: jnp.int32, 8: jnp.int64}
-
-
-def _ordered_bits(x):
-    """The bits of float ``x`` as a signed integer of its width that orders as ``x`` does
-    (negative floats' magnitude bits flipped)."""
-    bits = jax.lax.bitcast_convert_type(x, _INT[x.dtype.itemsize])
-    return jnp.where(bits < 0, bits ^ jnp.iinfo(bits.dtype).max, bits)
 
 
 def _select(groups, rows, u_nom, box, rtol, minmax):
@@ -383,10 +373,10 @@ def _top(key, k):
     n = key.shape[0]
     key = jnp.where(jnp.isnan(key), -jnp.inf, key)
     n_bits = max(int(n - 1).bit_length(), 1)
-    bits = _ordered_bits(key)
+    bits = ordered_bits(key)
     int_t = bits.dtype
     reverse = (n - 1 - jnp.arange(n)).astype(int_t)
-    wide = jnp.dtype(_INT[8]) if jax.config.jax_enable_x64 else int_t
+    wide = jnp.dtype(INT_OF_WIDTH[8]) if jax.config.jax_enable_x64 else int_t
     if wide != int_t:
         packed = (bits.astype(wide) << n_bits) | reverse.astype(wide)
     else:

@@ -30,7 +30,7 @@ def while_live(live, body, args, init):
 
     ``live(s)`` -> ``()`` bool and ``body(args, s)`` -> ``s`` are per-instance functions (they
     must not close over traced values: pass those in ``args``). Under ``vmap`` the body runs on
-    the live lanes only (:func:`_compacted`)."""
+    the live lanes only (:func:`_grouped`)."""
 
     @custom_vmap
     def loop(args, init):
@@ -49,42 +49,44 @@ def while_live(live, body, args, init):
 
 
 def _grouped(live, body, args, s, n):
-    """:func:`_compacted` on each of ``jax.device_count()`` equal blocks of the lanes (a batch
-    split over devices keeps each device's lanes on it: a compaction across the whole batch
-    would gather every lane onto every device)."""
-    groups = jax.device_count()
-    if groups == 1 or n % groups:
-        return _compacted(live, body, args, s, n)
+    """The batched loop over ``n`` lanes, compacted within each of ``jax.device_count()``
+    equal blocks (a batch split over devices keeps each device's lanes on it: a compaction
+    across the whole batch would gather every lane onto every device).
+
+    Each iteration lists every block's live lanes first (``order``, ``(groups, m + chunk)``),
+    then runs the body on the ``i``-th ``chunk`` of every block together (a loop of
+    ``ceil(max live per block / chunk)`` chunks) and scatters each chunk back. Only the
+    gathers, the scatters and the body are batched over the blocks (the body by a nested
+    ``vmap``, traced once): the loops carry the whole ``(n, ...)`` state, so no loop is
+    re-batched (which would trace the body again per loop level)."""
+    # (inside shard_map, a program per device: its lanes are all local)
+    manual = jax.sharding.get_abstract_mesh().manual_axes
+    groups = 1 if manual or n % jax.device_count() else jax.device_count()
+    m = n // groups
+    chunk = min(m, CHUNK)
+    v_live, v_body = jax.vmap(live), jax.vmap(jax.vmap(body))
+    # gathers and scatters batched over the blocks (a batch dimension the partitioner keeps
+    # on each block's device; plain indexing by (block, lane) would gather across devices)
+    gather = jax.vmap(lambda x, i: x[i])
+    scatter = jax.vmap(lambda x, i, y: x.at[i].set(y, mode="drop"))
 
     def split(x):
-        return x.reshape((groups, n // groups) + x.shape[1:])
-
-    out = jax.vmap(lambda a, t: _compacted(live, body, a, t, n // groups))(
-        jax.tree.map(split, args), jax.tree.map(split, s))
-    return jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]), out)
-
-
-def _compacted(live, body, args, s, n):
-    """The batched loop over ``n`` lanes: each iteration lists the live lanes first
-    (``order``), then runs ``vmap(body)`` on them ``CHUNK`` at a time (a loop of
-    ``ceil(live / CHUNK)`` chunks) and scatters each chunk back."""
-    chunk = min(n, CHUNK)
-    v_live, v_body = jax.vmap(live), jax.vmap(body)
+        return x.reshape((groups, m) + x.shape[1:])
 
     def iteration(s):
-        on = v_live(s)
-        count = jnp.sum(on, dtype=jnp.int32)
-        slot = jnp.where(on, jnp.cumsum(on, dtype=jnp.int32) - 1, n + chunk)
-        # live lanes in order, then n (out of range: a padding lane, dropped on the way back)
-        order = jnp.full((n + chunk,), n, jnp.int32).at[slot].set(
-            jnp.arange(n, dtype=jnp.int32), mode="drop")
+        on = split(v_live(s))  # (groups, m)
+        count = jnp.max(jnp.sum(on, axis=1, dtype=jnp.int32))
+        slot = jnp.where(on, jnp.cumsum(on, axis=1, dtype=jnp.int32) - 1, m + chunk)
+        # each block's live lanes in order, then m (out of range: a padding lane, dropped on
+        # the way back)
+        order = jax.vmap(lambda sl: jnp.full((m + chunk,), m, jnp.int32).at[sl].set(
+            jnp.arange(m, dtype=jnp.int32), mode="drop"))(slot)
 
         def one_chunk(i, s):
-            lanes = jax.lax.dynamic_slice(order, (i * chunk,), (chunk,))
-            take = jnp.minimum(lanes, n - 1)
-            new = v_body(jax.tree.map(lambda x: x[take], args),
-                         jax.tree.map(lambda x: x[take], s))
-            return jax.tree.map(lambda x, y: x.at[lanes].set(y, mode="drop"), s, new)
+            lanes = jax.lax.dynamic_slice_in_dim(order, i * chunk, chunk, axis=1)
+            take = jnp.minimum(lanes, m - 1)
+            new = v_body(*(jax.tree.map(lambda x: gather(split(x), take), t) for t in (args, s)))
+            return jax.tree.map(lambda x, y: scatter(split(x), lanes, y).reshape(x.shape), s, new)
 
         return jax.lax.fori_loop(0, (count + chunk - 1) // chunk, one_chunk, s)
 

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from calm_jax._math import safe_norm, safe_sqrt
+from calm_jax._math import fused_min, safe_norm, safe_sqrt
 from calm_jax.tree import pytree_dataclass
 
 S_THRES = 2.0
@@ -98,7 +98,7 @@ def sigma_star(x_hat, world, perc: Perception, radius=None):
               + 2 * radius * (off[:, 0] * rel[r, 0] + off[:, 1] * rel[r, 1]))
         mag = jnp.clip(1.0 - safe_sqrt(d2) / perc.s_max, 0.0, 1.0)
         mags = mags + jnp.where(world.beacon_mask[r], mag, 0.0)
-    s_min = jnp.min(mags)
+    s_min = fused_min(mags)
     ring_max = _sigma_of_magnitude(s_min, perc)  # sigma decreases with S: max sigma = min S
     d = safe_norm(rel)
     n_near = jnp.sum(world.beacon_mask & (d < perc.s_max + radius))

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from calm_jax import run_stats, tree
 from calm_jax.lipschitz import LipschitzTables
 from calm_jax.params import RunParams, Static
+from calm_jax.sharding import per_device
 from calm_jax.step import Transition, init_state, step
 from calm_jax.world import World
 
@@ -98,24 +99,37 @@ def batch_rollout(st: Static):
     """jit(rollout) over a batch of runs for one static signature (cached per Static); worlds
     and tables (stacked over worlds) are shared by the batch.
 
-    A batch of ``k > 1`` whole tiles of ``st.tile`` runs is scanned tile by tile (each tile
-    vmapped, and spread over the devices like the batch): its working set then stays in cache
-    (untiled, batch 8192 ran up to 36 % slower per robot-step than 1024) and each tile stops as
-    soon as its own runs are done. Tile j holds runs j, j + k, j + 2k, ... Results do not
-    depend on the tiling."""
+    A batch split over several devices runs as one program per device on its own block of
+    runs (:func:`calm_jax.sharding.per_device`): the devices never wait for each other inside
+    a step (each device's loops, the filter's working-set rounds and the early exit included,
+    end when its own runs are done).
+
+    A block of ``k > 1`` whole tiles (``st.tile`` runs, split like the batch) is scanned tile by
+    tile (each tile vmapped): its working set then stays in cache (untiled, batch 8192 ran up to
+    36 % slower per robot-step than 1024) and each tile stops as soon as its own runs are done.
+    Tile j holds runs j, j + k, j + 2k, ... of the block. Results do not depend on the tiling
+    or the split."""
 
     def run(w, t, p):
         TRACES["batch_rollout"] += 1  # Python side effect: runs once per trace only
         return rollout(w, t, p, st)
 
-    def batched(w, t, p):
+    def tiled(w, t, p, tile):
         n = jax.tree.leaves(p)[0].shape[0]
-        k = n // st.tile
-        if k < 2 or n % st.tile:
+        k = n // tile
+        if k < 2 or n % tile:
             return run(w, t, p)
-        tiles = jax.tree.map(lambda x: jnp.moveaxis(x.reshape((st.tile, k) + x.shape[1:]), 1, 0),
-                             p)
+        tiles = jax.tree.map(lambda x: jnp.moveaxis(x.reshape((tile, k) + x.shape[1:]), 1, 0), p)
         out = jax.lax.map(lambda q: run(w, t, q), tiles)
         return jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1).reshape((n,) + x.shape[2:]), out)
+
+    def batched(w, t, p):
+        n = jax.tree.leaves(p)[0].shape[0]
+
+        def block(w, t, p):  # a device's block of m runs: tiles of st.tile split like the batch
+            m = jax.tree.leaves(p)[0].shape[0]
+            return tiled(w, t, p, max(st.tile * m // n, 1))
+
+        return per_device(block, n, (False, False, True))(w, t, p)
 
     return jax.jit(batched)

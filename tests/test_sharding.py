@@ -58,3 +58,36 @@ def test_enable_host_devices_sets_xla_flags_once(monkeypatch):
     monkeypatch.setenv("CALM_JAX_HOST_DEVICES", "many")
     with pytest.raises(ValueError, match="CALM_JAX_HOST_DEVICES = 'many'"):
         runtime.enable_host_devices()
+
+
+PER_DEVICE = """
+import json, jax, jax.numpy as jnp, numpy as np
+from calm_jax import lanes, sharding
+def live(s):
+    return s[0] > 1
+def body(a, s):
+    x, n = s
+    return jnp.where(x % 2 == 0, x // 2, 3 * x + a), n + 1
+def f(a, x):
+    return jax.vmap(lambda x: lanes.while_live(live, body, a, (x, 0 * x)))(x)
+x = sharding.shard_runs(jnp.asarray(np.random.default_rng(0).integers(1, 99, 512)))
+split = jax.jit(sharding.per_device(f, 512, (False, True)))
+text = split.lower(1, x).compile().as_text()
+print(json.dumps({"same": bool(all(np.array_equal(np.asarray(u), np.asarray(v))
+                                   for u, v in zip(split(1, x), jax.jit(f)(1, x)))),
+                  "collectives": sum(text.count(op) for op in ("all-reduce(", "all-gather(",
+                                                               "collective-permute(")),
+                  "unsplit_is_fn": sharding.per_device(f, 8, (False, True)) is f}))
+"""
+
+
+def test_per_device_runs_each_block_alone():
+    """sharding.per_device: each device loops over its own block (no collective in the
+    program), with the results of the one-program batch; a batch too small to split is left
+    as it is."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               CALM_JAX_CACHE="off", JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", PER_DEVICE], env=env, capture_output=True,
+                         text=True, timeout=300, check=True)
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res == {"same": True, "collectives": 0, "unsplit_is_fn": True}

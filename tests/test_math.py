@@ -1,0 +1,47 @@
+"""calm_jax._math: fused_min equals jnp.min (NaN, infinities and signed zeros included) and
+ordered_bits orders as the floats do."""
+
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from calm_jax._math import fused_min, ordered_bits
+
+# (no subnormals: XLA's CPU float min/max flushes them to zero, the integer reduction keeps them)
+SPECIAL = st.sampled_from([np.nan, np.inf, -np.inf, 0.0, -0.0, 1.2e-38, -1.2e-38, 3.4e38, -3.4e38])
+
+
+@settings(max_examples=200, deadline=None)
+@given(dtype=st.sampled_from([np.float32, np.float64]), data=st.data())
+def test_fused_min_equals_jnp_min(dtype, data):
+    floats = st.floats(width=32, allow_subnormal=False)
+    x = data.draw(hnp.arrays(dtype, hnp.array_shapes(min_dims=1, max_dims=3, max_side=5),
+                             elements=st.one_of(floats, SPECIAL)))
+    axis = data.draw(st.one_of(st.none(), st.integers(0, x.ndim - 1)))
+    got, want = np.asarray(fused_min(jnp.asarray(x), axis=axis)), np.asarray(jnp.min(x, axis=axis))
+    assert got.dtype == want.dtype and got.shape == want.shape
+    np.testing.assert_array_equal(got, want)  # (NaN == NaN here; -0.0 == 0.0)
+
+
+@settings(max_examples=100, deadline=None)
+@given(x=hnp.arrays(np.float32, 16, elements=st.floats(width=32, allow_nan=False)))
+def test_ordered_bits_order_as_floats(x):
+    bits = np.asarray(ordered_bits(jnp.asarray(x)))
+    i, j = np.meshgrid(np.arange(16), np.arange(16))
+    strictly = x[i] < x[j]
+    assert np.all(bits[i][strictly] < bits[j][strictly])
+
+
+def test_fused_min_has_jnp_min_gradient():
+    """The sigma* ring is differentiated through (tests/test_diff.py): the derivative is
+    jnp.min's, ties included."""
+    import jax
+
+    x = jnp.asarray([[3.0, 1.0, 2.0, 1.0], [0.5, 4.0, -1.0, 7.0]])
+    for axis in (None, 0, 1):
+        def f(x, red, axis=axis):
+            return jnp.sum(jnp.sin(red(x * x, axis=axis)))
+        np.testing.assert_array_equal(np.asarray(jax.grad(f)(x, fused_min)),
+                                      np.asarray(jax.grad(f)(x, jnp.min)))
