@@ -1,6 +1,7 @@
 """Test configuration: float64, JAX footguns as errors, headless matplotlib, shared fixtures."""
 
 import atexit
+import logging
 import os
 import shutil
 import subprocess
@@ -17,7 +18,11 @@ if "CALM_JAX_CACHE" not in os.environ:
     os.environ["CALM_JAX_CACHE"] = tempfile.mkdtemp(prefix="calm_jax_tests_xla_")
     atexit.register(shutil.rmtree, os.environ["CALM_JAX_CACHE"], True)
 
+# matplotlib's font cache is built here, once: on a fresh machine its first import builds it and,
+# where that takes over 5 s (a loaded 2-core runner), logs "Matplotlib is building the font
+# cache" to stderr, which in a calm-jax subprocess would break the tests that read its stderr.
 import jax  # noqa: E402
+import matplotlib.font_manager  # noqa: E402, F401
 import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
@@ -65,11 +70,19 @@ def reference_sweep(tmp_path_factory):
     return d, p
 
 
+def _loggers() -> list[logging.Logger]:
+    """The root logger and every named one created so far."""
+    named = logging.Logger.manager.loggerDict.values()
+    return [logging.getLogger()] + [lg for lg in named if isinstance(lg, logging.Logger)]
+
+
 @pytest.fixture
 def run_app(monkeypatch):
     """Run the ``calm-jax`` Hydra app in this process (no JAX start-up or compile of a new
     process) with the given overrides: -> its exit code (0 when it returned). Hydra's global
-    state is restored afterwards."""
+    state and the logging set-up it makes are restored afterwards (its handlers write to this
+    test's captured streams, closed when the test ends: a record logged to them later would
+    print a "Logging error" traceback into another test's stderr)."""
     import copy
 
     from hydra.core.singleton import Singleton
@@ -78,6 +91,7 @@ def run_app(monkeypatch):
     from calm_jax import config as C
 
     state = copy.deepcopy(Singleton.get_state())
+    saved = {lg: (lg.handlers[:], lg.level, lg.propagate, lg.disabled) for lg in _loggers()}
 
     def run(*overrides: str) -> int:
         monkeypatch.setattr(sys, "argv", ["calm-jax", *overrides])
@@ -90,3 +104,11 @@ def run_app(monkeypatch):
 
     yield run
     Singleton.set_state(state)
+    for lg in _loggers():
+        handlers, level, propagate, disabled = saved.get(lg, ([], logging.NOTSET, True, False))
+        for h in lg.handlers:
+            if h not in handlers:
+                h.close()
+        lg.handlers[:] = handlers
+        lg.setLevel(level)
+        lg.propagate, lg.disabled = propagate, disabled
