@@ -9,8 +9,10 @@ from hypothesis.extra import numpy as hnp
 
 from calm_jax._math import fused_min, ordered_bits
 
-# (no subnormals: XLA's CPU float min/max flushes them to zero, the integer reduction keeps them)
-SPECIAL = st.sampled_from([np.nan, np.inf, -np.inf, 0.0, -0.0, 1.2e-38, -1.2e-38, 3.4e38, -3.4e38])
+# (no subnormals: XLA's CPU float min/max flushes them to zero, the integer reduction keeps them;
+# the extremes are float32's own, exact in both dtypes, as hypothesis requires of its elements)
+_TINY, _MAX = float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max)
+SPECIAL = st.sampled_from([np.nan, np.inf, -np.inf, 0.0, -0.0, _TINY, -_TINY, _MAX, -_MAX])
 
 
 @settings(max_examples=200, deadline=None)
