@@ -28,12 +28,20 @@ from calm_jax.sharding import per_device, shard_runs, stack_params
 
 
 def _timed(fn, *args, repeats: int):
-    times = []
+    return _timed_together({None: fn}, *args, repeats=repeats)[None]
+
+
+def _timed_together(fns: dict, *args, repeats: int) -> dict:
+    """Median seconds per call of each of ``fns`` on ``args``, timed interleaved (each round
+    calls every function once), so that a change in the machine's speed during the run shifts
+    them all alike and their ratios stay fair."""
+    times = {name: [] for name in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times[name].append(time.perf_counter() - t0)
+    return {name: statistics.median(t) for name, t in times.items()}
 
 
 def bench_rollout(world: str, robot: str, batch: int, steps: int, repeats: int,
@@ -119,8 +127,7 @@ def bench_cbfpy(batch: int, repeats: int, k: int = 2) -> dict | None:
     ours = split(lambda z, u: safety_filter(u, Gj, -(Gj @ z + offj), 1.0))
     res = ours(z, u_nom)
     out = {"K": k, "batch": batch}
-    out["calm_jax_solves_per_s"] = batch / _timed(lambda a, b: ours(a, b).u, z, u_nom,
-                                                  repeats=repeats)
+    solvers = {"calm_jax": lambda a, b: ours(a, b).u}
     for backend in CBFPY_BACKENDS:
         try:
             theirs = split(CBF.from_config(_Config(backend)).safety_filter)
@@ -128,14 +135,17 @@ def bench_cbfpy(batch: int, repeats: int, k: int = 2) -> dict | None:
         except Exception as e:  # a backend that is not installed
             out[f"cbfpy_{backend}_error"] = f"{type(e).__name__}: {e}"
             continue
-        out[f"cbfpy_{backend}_solves_per_s"] = batch / _timed(theirs, z, u_nom, repeats=repeats)
+        solvers[backend] = theirs
         # (compared where ours is feasible: a relaxed QP answers the infeasible ones too)
         both = np.asarray(res.feasible) & np.all(np.isfinite(u_theirs), -1)
         out[f"cbfpy_{backend}_compared"] = int(both.sum())
         out[f"cbfpy_{backend}_max_abs_diff"] = float(
             np.max(np.abs(u_theirs - np.asarray(res.u))[both], initial=0.0))
-        out[f"speedup_vs_{backend}"] = (out["calm_jax_solves_per_s"]
-                                        / out[f"cbfpy_{backend}_solves_per_s"])
+    seconds = _timed_together(solvers, z, u_nom, repeats=repeats)
+    out["calm_jax_solves_per_s"] = batch / seconds.pop("calm_jax")
+    for backend, t in seconds.items():
+        out[f"cbfpy_{backend}_solves_per_s"] = batch / t
+        out[f"speedup_vs_{backend}"] = out["calm_jax_solves_per_s"] * t / batch
     return out
 
 
