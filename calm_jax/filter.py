@@ -85,8 +85,10 @@ WORKING_SET = 4
 MAX_ROUNDS = 16
 """Working-set rounds per phase (QP, then min-max violation) before the loop gives up; never
 reached on the test and study instances (a result that did is flagged ``converged = False``)."""
-MINMAX_EXTRA = 1
-"""Extra rows in the min-max working set (at most three pieces are active there, not two)."""
+MINMAX_ROWS = 4
+"""Fewest rows in a min-max working set (else the QP's ``k``): at most three pieces are active
+at the min-max point, and a fourth row makes room for an incoming one. (k + 1 rows, as
+before 2026-12-17, ran 1.25x / 1.03x slower at K = 8 / 30 on the bench for no fewer rounds.)"""
 NORM_BOUNDS = ("exact", "conservative")
 
 _SQRT2 = math.sqrt(2.0)
@@ -832,8 +834,8 @@ def safety_filter(
     slack0 = _norm_slack(f_rows, u_box, rtol)[0]
     box_ok = jnp.all(slack0 >= 0)  # clip(u_nom) minimises over the box: then it is the optimum
     qp = _qp_phase(f_rows, f_faces, f_u, f_box, k, box_ok, rtol, projection_steps, max_rounds)
-    mm = _minmax_phase(f_rows, qp.u, f_box, min(n_rows, k + MINMAX_EXTRA), qp.certified, rtol,
-                       max_rounds)
+    mm = _minmax_phase(f_rows, qp.u, f_box, min(n_rows, max(k, MINMAX_ROWS)), qp.certified,
+                       rtol, max_rounds)
 
     u_qp = _qp_winner(qp, rows, faces, u_nom, box)
     u = jnp.where(box_ok, box.clip(u_nom), jnp.where(qp.certified, u_qp, mm.u))
