@@ -142,10 +142,11 @@ def bench_cbfpy(batch: int, repeats: int, k: int = 2) -> dict | None:
         out[f"cbfpy_{backend}_max_abs_diff"] = float(
             np.max(np.abs(u_theirs - np.asarray(res.u))[both], initial=0.0))
     seconds = _timed_together(solvers, z, u_nom, repeats=repeats)
-    out["calm_jax_solves_per_s"] = batch / seconds.pop("calm_jax")
+    t_ours = seconds.pop("calm_jax")
+    out["calm_jax_solves_per_s"] = batch / t_ours
     for backend, t in seconds.items():
         out[f"cbfpy_{backend}_solves_per_s"] = batch / t
-        out[f"speedup_vs_{backend}"] = out["calm_jax_solves_per_s"] * t / batch
+        out[f"speedup_vs_{backend}"] = t / t_ours
     return out
 
 
