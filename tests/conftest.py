@@ -104,8 +104,9 @@ def run_app(monkeypatch):
 
     yield run
     Singleton.set_state(state)
-    for lg in _loggers():
-        handlers, level, propagate, disabled = saved.get(lg, ([], logging.NOTSET, True, False))
+    for lg in _loggers():  # (a logger created during the run keeps its level, loses handlers)
+        handlers, level, propagate, disabled = saved.get(
+            lg, ([], lg.level, lg.propagate, lg.disabled))
         for h in lg.handlers:
             if h not in handlers:
                 h.close()
