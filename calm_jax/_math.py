@@ -91,3 +91,12 @@ def _fused_min_jvp(axis, primals, tangents):
     # (the integer bits carry no derivative: jnp.min's, computed only under differentiation)
     return (fused_min(primals[0], axis),
             jax.jvp(functools.partial(jnp.min, axis=axis), primals, tangents)[1])
+
+
+def first_argmin(x):
+    """``jnp.argmin(x)`` of a 1-D float array (the first minimum; the first NaN if any) by two
+    integer min-reductions that fuse with their producers: ``argmin`` itself is a slow serial
+    reduce on CPU."""
+    low = fused_min(x)
+    at = jnp.where(jnp.isnan(low), jnp.isnan(x), x == low)
+    return jnp.min(jnp.where(at, jnp.arange(x.shape[0]), x.shape[0]))

@@ -38,9 +38,11 @@ class LipschitzTables:
     """Per-world Lipschitz data.
 
     global_L (K, 3J): global constants (R0, R1), per error block j (block-major: L_f B, L_g B,
-    B of block 0, then block 1, ...). slopes (nx, ny, K, 3J, N): per-cell slope sets
-    sorted ascending along the last axis (R2). origin (2,), cell (): the grid's lower corner
-    and cell size.
+    B of block 0, then block 1, ...). slopes (nx, ny, N, K, 3J): per-cell slope sets sorted
+    ascending along the N pairs (R2), that axis before the obstacles' so that the two order
+    statistics the envelope reads are two contiguous (K, 3J) blocks per cell (with N last,
+    each of the K * 3J pairs of values was a cache line of its own: Cluttered R2 ran 1.18x
+    slower). origin (2,), cell (): the grid's lower corner and cell size.
     """
 
     global_L: jax.Array
@@ -199,6 +201,7 @@ def build_tables_on_grid(key, world: World, cell, *, nx: int, ny: int, n_pairs: 
     per_grid = jax.vmap(per_cell, (0, 0, None, None, None))
     slopes = per_grid(pairs, corners, world.centers, world.radii, radius_b)
     slopes = jnp.where(world.obstacle_mask[None, None, :, None, None], slopes, 0.0)
+    slopes = jnp.moveaxis(slopes, -1, 2)  # (nx, ny, K, 3J, N) -> (nx, ny, N, K, 3J)
     return LipschitzTables(
         global_L=global_constants(kg, world, n_global_pairs, certified=certified, dyn=dyn),
         slopes=slopes, origin=world.lo, cell=cell,
@@ -233,18 +236,17 @@ def envelope(tables: LipschitzTables, world_index, x_hat, half_width, beta, wind
     'linear' method), so it is exact for any beta in (0, 100] and
     monotone in beta (eq. 15); the envelope is its max over active cells.
     """
-    n_pairs = tables.slopes.shape[-1]
+    n_pairs = tables.slopes.shape[3]
     start, mask, covered = active_window(
         tables.origin[world_index], tables.cell[world_index], tables.slopes.shape[1:3],
         x_hat, half_width, window)
     pos = jnp.clip(beta, 0.0, 100.0) / 100.0 * (n_pairs - 1)
     i0 = jnp.clip(jnp.floor(pos).astype(jnp.int32), 0, max(n_pairs - 2, 0))
     frac = pos - i0
-    k = tables.slopes.shape[3]
     zero = jnp.zeros((), jnp.int32)
     sl = jax.lax.dynamic_slice(
-        tables.slopes, (jnp.asarray(world_index, jnp.int32), start[0], start[1], zero, zero, i0),
-        (1, window, window, k, tables.slopes.shape[4], min(2, n_pairs)))[0]
-    pct = sl[..., 0] + frac * (sl[..., -1] - sl[..., 0])  # (W, W, K, 3)
+        tables.slopes, (jnp.asarray(world_index, jnp.int32), start[0], start[1], i0, zero, zero),
+        (1, window, window, min(2, n_pairs)) + tables.slopes.shape[4:])[0]
+    pct = sl[:, :, 0] + frac * (sl[:, :, -1] - sl[:, :, 0])  # (W, W, K, 3J)
     env = jnp.max(jnp.where(mask[:, :, None, None], pct, 0.0), axis=(0, 1))
     return env, covered

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from calm_jax._math import safe_norm, safe_sqrt
+from calm_jax._math import first_argmin, safe_norm, safe_sqrt
 from calm_jax.constants import D_ROBOT
 from calm_jax.world import World
 
@@ -35,10 +35,10 @@ def min_opening(p, c1, r1, c2, r2):
 def closest_pair(h, world: World):
     """The obstacle with the smallest barrier value and, among those leaving an opening of at
     least d_robot to it (a closed pair of touching circles is no opening), the next one."""
-    i = jnp.argmin(h)
+    i = first_argmin(h)
     gap = (safe_norm(world.centers - world.centers[i][None]) - world.radii
            - world.radii[i])
-    j = jnp.argmin(jnp.where((jnp.arange(h.shape[0]) == i) | (gap < D_ROBOT), jnp.inf, h))
+    j = first_argmin(jnp.where((jnp.arange(h.shape[0]) == i) | (gap < D_ROBOT), jnp.inf, h))
     return i, j
 
 

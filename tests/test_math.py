@@ -1,5 +1,5 @@
-"""calm_jax._math: fused_min equals jnp.min (NaN, infinities and signed zeros included) and
-ordered_bits orders as the floats do."""
+"""calm_jax._math: fused_min equals jnp.min and first_argmin jnp.argmin (NaN, infinities and
+signed zeros included), and ordered_bits orders as the floats do."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from calm_jax._math import fused_min, ordered_bits
+from calm_jax._math import first_argmin, fused_min, ordered_bits
 
 # (no subnormals: XLA's CPU float min/max flushes them to zero, the integer reduction keeps them;
 # the extremes are float32's own, exact in both dtypes, as hypothesis requires of its elements)
@@ -25,6 +25,17 @@ def test_fused_min_equals_jnp_min(dtype, data):
     got, want = np.asarray(fused_min(jnp.asarray(x), axis=axis)), np.asarray(jnp.min(x, axis=axis))
     assert got.dtype == want.dtype and got.shape == want.shape
     np.testing.assert_array_equal(got, want)  # (NaN == NaN here; -0.0 == 0.0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(dtype=st.sampled_from([np.float32, np.float64]), data=st.data())
+def test_first_argmin_equals_jnp_argmin(dtype, data):
+    """Ties (a few repeated values), NaN and signed zeros: the first minimum, as argmin's."""
+    values = st.one_of(st.sampled_from([1.0, -2.5, 3.0]), SPECIAL,
+                       st.floats(width=32, allow_subnormal=False))
+    x = data.draw(hnp.arrays(dtype, st.integers(1, 12), elements=values))
+    got = int(first_argmin(jnp.asarray(x)))
+    assert got == int(jnp.argmin(jnp.asarray(x))), x
 
 
 @settings(max_examples=100, deadline=None)
