@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from calm_jax import config as C
-from calm_jax import runtime, sweep
+from calm_jax import profiling, runtime, sweep
 from calm_jax.filter import safety_filter
 from calm_jax.results import check_output_dir, write_json
 from calm_jax.rollout import batch_rollout
@@ -45,9 +45,10 @@ def _timed_together(fns: dict, *args, repeats: int) -> dict:
 
 
 def bench_rollout(world: str, robot: str, batch: int, steps: int, repeats: int,
-                  dynamics: str = "single_integrator") -> dict:
+                  dynamics: str = "single_integrator", profile: bool = False) -> dict:
     """Robot-steps per second of one robot variant and dynamics in one world at one batch
-    size."""
+    size; with ``profile``, also each part of the step's share of the time
+    (:func:`calm_jax.profiling.profile`)."""
     cfg = C.replace(C.Config(), **{"world.name": world, "robot.name": robot,
                                    "dynamics.name": dynamics, "sim.horizon": steps * 0.02})
     g = sweep.seed_group(cfg, batch)
@@ -57,11 +58,21 @@ def bench_rollout(world: str, robot: str, batch: int, steps: int, repeats: int,
     compiled = fn.lower(g.worlds, g.tables, params).compile()
     compile_s = time.perf_counter() - t0
     run_s = _timed(compiled, g.worlds, g.tables, params, repeats=repeats)
-    return {"world": world, "robot": robot, "dynamics": dynamics, "batch": batch,
-            "steps": g.static.n_steps,
-            "compile_s": compile_s, "run_s": run_s,
-            "robot_steps_per_s": batch * g.static.n_steps / run_s,
-            "peak_rss_mib": peak_rss_mib()}
+    out = {"world": world, "robot": robot, "dynamics": dynamics, "batch": batch,
+           "steps": g.static.n_steps,
+           "compile_s": compile_s, "run_s": run_s,
+           "robot_steps_per_s": batch * g.static.n_steps / run_s,
+           "peak_rss_mib": peak_rss_mib()}
+    if profile:
+        out["profile"] = profiling.profile(compiled, (g.worlds, g.tables, params), repeats)
+    return out
+
+
+def _print_profile(prof: dict, top: int = 6) -> None:
+    print("    parts: " + ", ".join(f"{p} {100 * f:.1f}%" for p, f in prof["parts"].items()))
+    print("    costliest kernels: " + ", ".join(
+        f"{k['name']} ({k['part']}) {100 * k['share']:.1f}%" for k in prof["kernels"][:top]),
+        flush=True)
 
 
 def bench_filter(k: int, batch: int, repeats: int) -> dict:
@@ -190,6 +201,9 @@ def main(argv=None) -> None:
     ap.add_argument("--compare", action="store_true",
                     help="also time cbfpy (qpax and elastiqp backends, if installed) on the "
                          "same half-plane filters, K as --filter-k")
+    ap.add_argument("--profile", action="store_true",
+                    help="also profile each rollout (jax.profiler, --repeats calls): each part "
+                         "of the step's share of the kernel time, and the costliest kernels")
     ap.add_argument("--json", default=None, help="write all figures to this JSON file")
     a = ap.parse_args(argv)
     if a.json:
@@ -212,11 +226,13 @@ def main(argv=None) -> None:
     for dyn, world, robot in itertools.product(a.dynamics.split(","), a.worlds.split(","),
                                                a.robots.split(",")):
         for batch in (int(b) for b in a.batches.split(",")):
-            r = bench_rollout(world, robot, batch, a.steps, a.repeats, dyn)
+            r = bench_rollout(world, robot, batch, a.steps, a.repeats, dyn, a.profile)
             rows.append(r)
             print(f"{dyn:<19}{world:<10}{robot:<6}{batch:>7}{r['compile_s']:>11.2f}"
                   f"{r['run_s']:>9.3f}{r['robot_steps_per_s'] / 1e6:>11.3f}"
                   f"{r['peak_rss_mib']:>10.0f}", flush=True)
+            if a.profile:
+                _print_profile(r["profile"])
     if a.filter_k:
         print(f"\nfilter alone, batch {a.filter_batch}, working set 4, split over "
               f"{jax.device_count()} device(s) as the rollout's batch:")

@@ -606,6 +606,7 @@ def _qp_phase(rows, faces, u_nom, box, k, box_ok, rtol, projection_steps, max_ro
     nothing to do."""
     zero = jnp.zeros((), jnp.int32)
 
+    @jax.named_scope("qp_round")
     def solve(a, s, W):
         rows, faces, u_nom, box = a
         rw = _take_rows(rows, W)
@@ -677,6 +678,7 @@ def _minmax_phase(rows, u0, box, k, skip, rtol, max_rounds):
         return _top(jnp.where(constant(rows), -jnp.inf,
                               -_norm_slack(rows, s.u, rtol)[0] * rows.scale), k)
 
+    @jax.named_scope("minmax_round")
     def solve(a, s, W):
         rows, box = a
         anchor = jnp.where(s.rounds == 0, W[0], s.anchor)

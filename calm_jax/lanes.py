@@ -73,6 +73,7 @@ def _grouped(live, body, args, s, n):
     def split(x):
         return x.reshape((groups, m) + x.shape[1:])
 
+    @jax.named_scope("compaction")  # (the body inside it has scopes of its own)
     def iteration(s):
         on = split(v_live(s))  # (groups, m)
         count = jnp.max(jnp.sum(on, axis=1, dtype=jnp.int32))

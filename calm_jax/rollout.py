@@ -64,7 +64,9 @@ def rollout(worlds: World, tables: LipschitzTables, p: RunParams, st: Static):
     def body_one(c, key, world, tables, p):
         s, r = c
         s, tr = step(s, key, world, tables, p, st)
-        return (s, run_stats.update(r, tr, world, st)), (record(tr) if st.record else None)
+        with jax.named_scope("statistics"):
+            r = run_stats.update(r, tr, world, st)
+        return (s, r), (record(tr) if st.record else None)
 
     # checkpointed step: reverse mode keeps only the carry per step (no cost without AD)
     v_body = jax.checkpoint(jax.vmap(body_one, in_axes=(0, 0, 0, None, 0)))

@@ -106,9 +106,11 @@ def control(key, x, level, world: World, tables: LipschitzTables, p: RunParams,
     ``world`` is this run's world; ``tables`` are stacked over worlds."""
     dyn = st.dynamics
     perc = p.perception
-    p_hat, sigma_true = estimate(key, dyn.position(x), world, perc)
-    x_hat = dyn.estimate(jax.random.fold_in(key, 1), x, p_hat)
-    e_hat = eps_hat(p_hat, world, perc)
+    # (each part under a named scope: calm-jax-bench --profile charges its kernels to it)
+    with jax.named_scope("perception"):
+        p_hat, sigma_true = estimate(key, dyn.position(x), world, perc)
+        x_hat = dyn.estimate(jax.random.fold_in(key, 1), x, p_hat)
+        e_hat = eps_hat(p_hat, world, perc)
     is_r2 = p.variant == R2
     bounds = tuple(e * p.eps_scale for e in dyn.error_bounds(
         jnp.where(p.variant == R0, perc.eps_max, e_hat)))
@@ -117,22 +119,28 @@ def control(key, x, level, world: World, tables: LipschitzTables, p: RunParams,
     level = jnp.where(is_r2, level, top)
     beta = jnp.where(is_r2, p.supervisor.betas[level], 100.0)
     v_max = p.supervisor.v_maxs[level]
-    env, covered = envelope(tables, p.world_index, p_hat,
-                            eps + 2 * st.dt * dyn.position_rate(v_max), beta, st.window)
-    L = jnp.where(is_r2, env, tables.global_L[p.world_index])
-    h, lfh, lgh = barrier_terms(x_hat, world, dyn)
-    a, b = margin_coefficients(L, bounds, p.gamma)
-    G, c = constraint_rows(h, lfh, lgh, a, p.gamma)
-    u_nom = nominal_control(x_hat, world.route, v_max, p.gain, dyn)
-    res = safety_filter(u_nom, G, c, dyn.input_box(v_max), b,
-                        mask=world.obstacle_mask, working_set=st.working_set)
+    with jax.named_scope("envelope"):
+        env, covered = envelope(tables, p.world_index, p_hat,
+                                eps + 2 * st.dt * dyn.position_rate(v_max), beta, st.window)
+        L = jnp.where(is_r2, env, tables.global_L[p.world_index])
+    with jax.named_scope("barrier"):
+        h, lfh, lgh = barrier_terms(x_hat, world, dyn)
+        a, b = margin_coefficients(L, bounds, p.gamma)
+        G, c = constraint_rows(h, lfh, lgh, a, p.gamma)
+    with jax.named_scope("nominal"):
+        u_nom = nominal_control(x_hat, world.route, v_max, p.gain, dyn)
+    with jax.named_scope("filter"):
+        res = safety_filter(u_nom, G, c, dyn.input_box(v_max), b,
+                            mask=world.obstacle_mask, working_set=st.working_set)
+    with jax.named_scope("barrier"):
+        h_hat = jnp.min(robust_barrier(h, a, p.gamma))
+        margin = value_at_min(h, safety_margin(a, b, res.u))
+        rows_finite = (jnp.all(jnp.isfinite(G)) & jnp.all(jnp.isfinite(c))
+                       & jnp.all(jnp.isfinite(b)))
     return Control(
         x_hat=x_hat, sigma_true=sigma_true, sigma_star=e_hat / perc.confidence, eps=eps,
         beta=beta, v_max=v_max, level=level, u=res.u, u_nom=u_nom, feasible=res.feasible,
-        active=res.active, h_hat=jnp.min(robust_barrier(h, a, p.gamma)),
-        margin=value_at_min(h, safety_margin(a, b, res.u)),
-        rows_finite=jnp.all(jnp.isfinite(G)) & jnp.all(jnp.isfinite(c))
-        & jnp.all(jnp.isfinite(b)),
+        active=res.active, h_hat=h_hat, margin=margin, rows_finite=rows_finite,
         env=L, covered=(covered | ~is_r2) & dyn.in_box(x) & dyn.in_box(x_hat))
 
 
@@ -143,32 +151,35 @@ def step(s: SimState, key, world: World, tables: LipschitzTables, p: RunParams,
     t = s.t
     ctl = control(jax.random.fold_in(key, t), s.x, s.sup.level, world, tables, p, st)
     u = ctl.u
-    x_new = dyn.integrate(s.x, u, st.dt)
-    finite = (jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(ctl.u_nom))
-              & ctl.rows_finite)
+    with jax.named_scope("dynamics"):
+        x_new = dyn.integrate(s.x, u, st.dt)
+        finite = (jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(ctl.u_nom))
+                  & ctl.rows_finite)
     in_horizon = t < st.n_steps  # steps past the horizon (early-exit blocks) are inert
     alive = ~s.done & in_horizon
     x_new = jnp.where(alive & finite, x_new, s.x)
 
-    p_hat = dyn.position(ctl.x_hat)
-    s_hat = route_progress(p_hat, world.route)
-    # odometry: the commanded step from the estimate, along the route
-    d_prog = route_progress(dyn.position(dyn.integrate(ctl.x_hat, u, st.dt)), world.route) - s_hat
-    new_sup, switched = sup.step(s.sup, p.supervisor,
-                                 sup.next_progress(s.sup, p.supervisor, d_prog, s_hat),
-                                 ctl.h_hat, st.dt)
+    with jax.named_scope("supervisor"):
+        p_hat = dyn.position(ctl.x_hat)
+        s_hat = route_progress(p_hat, world.route)
+        # odometry: the commanded step from the estimate, along the route
+        d_prog = (route_progress(dyn.position(dyn.integrate(ctl.x_hat, u, st.dt)), world.route)
+                  - s_hat)
+        new_sup, switched = sup.step(s.sup, p.supervisor,
+                                     sup.next_progress(s.sup, p.supervisor, d_prog, s_hat),
+                                     ctl.h_hat, st.dt)
     supervised = alive & (p.variant == R2)  # R0 and R1 keep the top level
     new_sup = tree.where(supervised, new_sup, s.sup)
     switched = switched & supervised
 
-    pos_new = dyn.position(x_new)
-    h_all = clearances(x_new, world, dyn)
-    s_true = route_progress(pos_new, world.route)
-    improved = s_true > s.s_best + st.deadlock_progress
-    s_best = jnp.where(alive & improved, s_true, s.s_best)
-    t_best = jnp.where(alive & improved, t + 1, s.t_best)
-    reached = safe_norm(dyn.barrier_point(x_new) - world.goal) < st.goal_tolerance
-    deadlocked = (t + 1 - t_best) > st.deadlock_steps
+    with jax.named_scope("outcome"):  # true clearances, progress, goal and deadlock
+        h_all = clearances(x_new, world, dyn)
+        s_true = route_progress(dyn.position(x_new), world.route)
+        improved = s_true > s.s_best + st.deadlock_progress
+        s_best = jnp.where(alive & improved, s_true, s.s_best)
+        t_best = jnp.where(alive & improved, t + 1, s.t_best)
+        reached = safe_norm(dyn.barrier_point(x_new) - world.goal) < st.goal_tolerance
+        deadlocked = (t + 1 - t_best) > st.deadlock_steps
     new = SimState(t=t + 1, x=x_new, sup=new_sup, done=s.done | reached | deadlocked | ~finite,
                    s_best=s_best, t_best=t_best)
     return new, Transition(before=s, control=ctl, alive=alive, in_horizon=in_horizon,

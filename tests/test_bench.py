@@ -6,22 +6,44 @@ import os
 import jax
 import pytest
 
-from calm_jax import bench
+from calm_jax import bench, profiling
 
 
 def test_bench_writes_json(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # main() may extend it
     out = tmp_path / "bench.json"
     bench.main(["--batches", "2", "--robots", "r0", "--steps", "4", "--filter-k", "2",
-                "--filter-batch", "8", "--repeats", "1", "--json", str(out)])
+                "--filter-batch", "8", "--repeats", "1", "--profile", "--json", str(out)])
     data = json.loads(out.read_text())
     (row,) = data["rollout"]
     assert row["batch"] == 2 and row["steps"] == 4 and row["robot_steps_per_s"] > 0
     assert row["compile_s"] > 0 and row["peak_rss_mib"] > 0
+    parts = row["profile"]["parts"]  # every kernel charged to a part of the step
+    assert set(parts) <= set(profiling.PARTS) | {"other"}
+    assert {"perception", "filter", "statistics"} <= set(parts)
+    assert abs(sum(parts.values()) - 1.0) < 1e-9 and row["profile"]["kernel_ms"] > 0
+    assert all(k["part"] in parts and k["count"] >= 1 for k in row["profile"]["kernels"])
     (f,) = data["filter"]
     assert f["K"] == 2 and f["b0_solves_per_s"] > 0 and f["b_pos_solves_per_s"] > 0
     assert data["backend"] and data["jax"] and data["compare"] == []
-    assert "M steps/s" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "M steps/s" in printed and "parts: " in printed
+
+
+def test_profile_charges_each_instruction_to_its_innermost_part():
+    """Scope paths as XLA writes them (vmap(...) around names, jit(...) of library calls);
+    an instruction without metadata counts for its first operand's part."""
+    hlo = """
+  %a = f32[8]{0} fusion(%p), metadata={op_name="jit(f)/vmap(filter)/qp_round/jit(_where)/select_n"}
+  %b = f32[8]{0} fusion(%a), kind=kLoop, metadata={op_name="jit(f)/vmap(filter)/compaction/gather"}
+  %c = f32[8]{0} fusion(%b), metadata={op_name="jit(f)/checkpoint/vmap(envelope)/reduce_max"}
+  %wrapped_reduce-window.3 = pred[8,2]{1,0} fusion(%constant.1, %c), kind=kLoop
+  ROOT %d = f32[8]{0} add(%c, %c), metadata={op_name="jit(f)/while/body/add"}
+  %e = f32[8]{0} copy(%d)
+"""
+    assert profiling.instruction_parts(hlo) == {
+        "a": "qp_round", "b": "compaction", "c": "envelope", "wrapped_reduce-window.3": "envelope",
+        "d": "other", "e": "other"}
 
 
 def test_cbfpy_comparison_agrees():
