@@ -44,11 +44,16 @@ def _timed_together(fns: dict, *args, repeats: int) -> dict:
     return {name: statistics.median(t) for name, t in times.items()}
 
 
+PROFILE_MAX_ROBOT_STEPS = 2**19
+"""Largest batch x steps that ``--profile`` traces: the profiler holds every kernel event in
+memory, about 6 KB per robot-step (1.3-1.6 GiB for Gap / Cluttered R2 at 1024 x 250)."""
+
+
 def bench_rollout(world: str, robot: str, batch: int, steps: int, repeats: int,
                   dynamics: str = "single_integrator", profile: bool = False) -> dict:
     """Robot-steps per second of one robot variant and dynamics in one world at one batch
-    size; with ``profile``, also each part of the step's share of the time
-    (:func:`calm_jax.profiling.profile`)."""
+    size; with ``profile``, also each part of the step's share of the time in one call
+    (:func:`calm_jax.profiling.profile`; only up to :data:`PROFILE_MAX_ROBOT_STEPS`)."""
     cfg = C.replace(C.Config(), **{"world.name": world, "robot.name": robot,
                                    "dynamics.name": dynamics, "sim.horizon": steps * 0.02})
     g = sweep.seed_group(cfg, batch)
@@ -63,8 +68,8 @@ def bench_rollout(world: str, robot: str, batch: int, steps: int, repeats: int,
            "compile_s": compile_s, "run_s": run_s,
            "robot_steps_per_s": batch * g.static.n_steps / run_s,
            "peak_rss_mib": peak_rss_mib()}
-    if profile:
-        out["profile"] = profiling.profile(compiled, (g.worlds, g.tables, params), repeats)
+    if profile and batch * g.static.n_steps <= PROFILE_MAX_ROBOT_STEPS:
+        out["profile"] = profiling.profile(compiled, (g.worlds, g.tables, params))
     return out
 
 
@@ -202,8 +207,9 @@ def main(argv=None) -> None:
                     help="also time cbfpy (qpax and elastiqp backends, if installed) on the "
                          "same half-plane filters, K as --filter-k")
     ap.add_argument("--profile", action="store_true",
-                    help="also profile each rollout (jax.profiler, --repeats calls): each part "
-                         "of the step's share of the kernel time, and the costliest kernels")
+                    help="also profile one call of each rollout of at most 2^19 robot-steps "
+                         "(jax.profiler): each part of the step's share of the kernel time, and "
+                         "the costliest kernels")
     ap.add_argument("--json", default=None, help="write all figures to this JSON file")
     a = ap.parse_args(argv)
     if a.json:
@@ -231,8 +237,11 @@ def main(argv=None) -> None:
             print(f"{dyn:<19}{world:<10}{robot:<6}{batch:>7}{r['compile_s']:>11.2f}"
                   f"{r['run_s']:>9.3f}{r['robot_steps_per_s'] / 1e6:>11.3f}"
                   f"{r['peak_rss_mib']:>10.0f}", flush=True)
-            if a.profile:
+            if "profile" in r:
                 _print_profile(r["profile"])
+            elif a.profile:
+                print(f"    (not profiled: batch x steps above {PROFILE_MAX_ROBOT_STEPS}, the "
+                      "trace would not fit in memory)")
     if a.filter_k:
         print(f"\nfilter alone, batch {a.filter_batch}, working set 4, split over "
               f"{jax.device_count()} device(s) as the rollout's batch:")

@@ -62,7 +62,7 @@ def _kernel_events(trace_dir: Path):
     return [(e["name"], e.get("dur", 0.0)) for e in events if e.get("ph") == "X"]
 
 
-def profile(compiled, args, calls: int = 3, top: int = 12) -> dict:
+def profile(compiled, args, calls: int = 1, top: int = 12) -> dict:
     """Profile ``calls`` calls of ``compiled(*args)`` (a ``jax.stages.Compiled``) -> a dict:
     ``kernel_ms`` the kernels' time summed over devices, ``parts`` each part's share of it
     (largest first) and ``kernels`` the ``top`` costliest kernels (name, part, share, count)."""
