@@ -59,6 +59,7 @@ def bench_rollout(world: str, robot: str, batch: int, steps: int, repeats: int,
     g = sweep.seed_group(cfg, batch)
     params = stack_params(g.params)
     fn = batch_rollout(g.static)
+    jax.clear_caches()  # (else a row whose program an earlier row compiled reports 0 s)
     t0 = time.perf_counter()
     compiled = fn.lower(g.worlds, g.tables, params).compile()
     compile_s = time.perf_counter() - t0
