@@ -1,14 +1,15 @@
 """Where a compiled program's time goes, by the parts of the step (``calm-jax-bench --profile``).
 
 The step's parts run under :func:`jax.named_scope` names (:data:`PARTS`); XLA keeps the scope
-path of every instruction in its ``op_name`` metadata. A :func:`jax.profiler.trace` of a few
-calls records one event per executed kernel, named after its HLO instruction. Each kernel's
+path of every instruction in its ``op_name`` metadata. A :func:`jax.profiler.trace` of a
+call records one event per executed kernel, named after its HLO instruction. Each kernel's
 time is charged to the innermost part on its scope path; container events (``while``,
 ``conditional``, ``call``: their time is their kernels') are skipped. What no part claims is
-reported as ``other`` (the rollout's loops, the integration, the early exit).
+reported as ``other`` (the rollout's loops and early exit, the random draws, copies).
 
-Times are summed over every device's thread, so shares, not seconds, compare across runs; the
-profiler's own cost per kernel inflates the many small kernels somewhat.
+Times are summed over every device's thread, so shares, not seconds, compare across runs. The
+profiler's own cost per kernel inflates the share of thousands of tiny kernels (the rolled
+threefry loop's copies: 6.5 % of Gap R2 in the profile, nothing gained by unrolling it).
 """
 
 from __future__ import annotations
