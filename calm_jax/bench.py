@@ -1,7 +1,9 @@
 """``calm-jax-bench``: throughput of the jitted batched rollout and of the filter alone.
 
-Compile seconds are timed separately (``lower().compile()``); run seconds are medians over
-repeats after ``block_until_ready``. Peak memory is the process's peak resident set size.
+Compile seconds are timed separately (``lower().compile()``, after JAX's caches are cleared:
+each row's trace, lowering and XLA compile, cold); run seconds are medians over repeats after
+``block_until_ready``. Peak memory is the process's peak resident set size (``--profile``
+runs after every row is timed, so it enters no row's figure).
 """
 
 from __future__ import annotations
@@ -50,16 +52,16 @@ memory, about 6 KB per robot-step (1.3-1.6 GiB for Gap / Cluttered R2 at 1024 x 
 
 
 def bench_rollout(world: str, robot: str, batch: int, steps: int, repeats: int,
-                  dynamics: str = "single_integrator", profile: bool = False) -> dict:
+                  dynamics: str = "single_integrator", programs: list | None = None) -> dict:
     """Robot-steps per second of one robot variant and dynamics in one world at one batch
-    size; with ``profile``, also each part of the step's share of the time in one call
-    (:func:`calm_jax.profiling.profile`; only up to :data:`PROFILE_MAX_ROBOT_STEPS`)."""
+    size. Compile seconds are those of ``lower().compile()`` with whatever JAX has cached
+    (:func:`main` clears its caches first). With ``programs`` (a list), the row, its compiled
+    rollout and its arguments are appended to it, for :func:`profile_rows`."""
     cfg = C.replace(C.Config(), **{"world.name": world, "robot.name": robot,
                                    "dynamics.name": dynamics, "sim.horizon": steps * 0.02})
     g = sweep.seed_group(cfg, batch)
     params = stack_params(g.params)
     fn = batch_rollout(g.static)
-    jax.clear_caches()  # (else a row whose program an earlier row compiled reports 0 s)
     t0 = time.perf_counter()
     compiled = fn.lower(g.worlds, g.tables, params).compile()
     compile_s = time.perf_counter() - t0
@@ -69,9 +71,30 @@ def bench_rollout(world: str, robot: str, batch: int, steps: int, repeats: int,
            "compile_s": compile_s, "run_s": run_s,
            "robot_steps_per_s": batch * g.static.n_steps / run_s,
            "peak_rss_mib": peak_rss_mib()}
-    if profile and batch * g.static.n_steps <= PROFILE_MAX_ROBOT_STEPS:
-        out["profile"] = profiling.profile(compiled, (g.worlds, g.tables, params))
+    if programs is not None:
+        programs.append((out, compiled, (g.worlds, g.tables, params)))
     return out
+
+
+def profile_rows(programs: list) -> None:
+    """Add each row's ``profile`` (:func:`calm_jax.profiling.profile` of one call) to the rows
+    of ``programs`` (from :func:`bench_rollout`) of at most :data:`PROFILE_MAX_ROBOT_STEPS`,
+    printing each; run after every row is timed, so that no row's peak memory includes the
+    profiler's. A profile that fails is reported in the row (``profile_error``), not raised."""
+    for row, compiled, args in programs:
+        name = f"{row['dynamics']} {row['world']} {row['robot']} batch {row['batch']}"
+        if row["batch"] * row["steps"] > PROFILE_MAX_ROBOT_STEPS:
+            print(f"{name}: not profiled (batch x steps above {PROFILE_MAX_ROBOT_STEPS}: the "
+                  "trace would not fit in memory)")
+            continue
+        try:
+            row["profile"] = profiling.profile(compiled, args)
+        except Exception as e:  # (the timed figures are kept whatever the profiler does)
+            row["profile_error"] = f"{type(e).__name__}: {e}"
+            print(f"{name}: profile failed: {row['profile_error']}")
+            continue
+        print(f"{name}:")
+        _print_profile(row["profile"])
 
 
 def _print_profile(prof: dict, top: int = 6) -> None:
@@ -230,19 +253,19 @@ def main(argv=None) -> None:
                   flush=True)
     print(f"{'dynamics':<19}{'world':<10}{'robot':<6}{'batch':>7}{'compile s':>11}{'run s':>9}"
           f"{'M steps/s':>11}{'peak MiB':>10}")
+    programs = [] if a.profile else None
     for dyn, world, robot in itertools.product(a.dynamics.split(","), a.worlds.split(","),
                                                a.robots.split(",")):
         for batch in (int(b) for b in a.batches.split(",")):
-            r = bench_rollout(world, robot, batch, a.steps, a.repeats, dyn, a.profile)
+            jax.clear_caches()  # each row's compile cold (rows may share a program)
+            r = bench_rollout(world, robot, batch, a.steps, a.repeats, dyn, programs)
             rows.append(r)
             print(f"{dyn:<19}{world:<10}{robot:<6}{batch:>7}{r['compile_s']:>11.2f}"
                   f"{r['run_s']:>9.3f}{r['robot_steps_per_s'] / 1e6:>11.3f}"
                   f"{r['peak_rss_mib']:>10.0f}", flush=True)
-            if "profile" in r:
-                _print_profile(r["profile"])
-            elif a.profile:
-                print(f"    (not profiled: batch x steps above {PROFILE_MAX_ROBOT_STEPS}, the "
-                      "trace would not fit in memory)")
+    if a.profile:
+        print("\nprofiles (one call each; shares of the kernel time summed over the devices):")
+        profile_rows(programs)
     if a.filter_k:
         print(f"\nfilter alone, batch {a.filter_batch}, working set 4, split over "
               f"{jax.device_count()} device(s) as the rollout's batch:")

@@ -37,8 +37,9 @@ _OPERAND = re.compile(r"%([\w.\-]+)")
 def instruction_parts(hlo_text: str) -> dict[str, str]:
     """HLO instruction name -> the part of :data:`PARTS` it belongs to (``other`` if none),
     from a compiled module's text (``compiled.as_text()``). An instruction that XLA made
-    without metadata (the first stage of a reduction it split, a copy) counts for the part of
-    its first operand that has one (operands precede their users in the text)."""
+    without metadata (the first stage of a reduction it split, a copy) counts for the first of
+    its operands that is charged to a part of :data:`PARTS` (operands precede their users in
+    the text)."""
     out = {}
     for name, rest in _INSTRUCTION.findall(hlo_text):
         op_name = _OP_NAME.search(rest)
@@ -52,11 +53,11 @@ def instruction_parts(hlo_text: str) -> dict[str, str]:
 
 
 def _kernel_events(trace_dir: Path):
-    """(name, microseconds) of every complete event in the perfetto trace under
-    ``trace_dir``."""
-    files = sorted(trace_dir.rglob("perfetto_trace.json.gz"))
+    """(name, microseconds) of every complete event in the trace that :func:`jax.profiler.trace`
+    wrote under ``trace_dir`` (its ``*.trace.json.gz``: Chrome trace-event format)."""
+    files = sorted(trace_dir.rglob("*.trace.json.gz"))
     if not files:
-        raise RuntimeError(f"jax.profiler wrote no perfetto trace under {trace_dir}")
+        raise RuntimeError(f"jax.profiler wrote no trace under {trace_dir}")
     with gzip.open(files[-1], "rt") as f:
         data = json.load(f)
     events = data["traceEvents"] if isinstance(data, dict) else data
@@ -70,7 +71,7 @@ def profile(compiled, args, calls: int = 1, top: int = 12) -> dict:
     parts_of = instruction_parts(compiled.as_text())
     jax.block_until_ready(compiled(*args))
     with tempfile.TemporaryDirectory() as tmp:
-        with jax.profiler.trace(tmp, create_perfetto_trace=True):
+        with jax.profiler.trace(tmp):
             for _ in range(calls):
                 jax.block_until_ready(compiled(*args))
         events = _kernel_events(Path(tmp))

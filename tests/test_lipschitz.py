@@ -99,6 +99,26 @@ def test_low_percentiles_shrink_the_envelope(gap_tables):
     assert float(e40[10, 2]) < 0.8 * float(e100[10, 2])
 
 
+@settings(max_examples=25, deadline=None)
+@given(x=st.floats(-1.9, 29.9), y=st.floats(-4.9, 4.9), hw=st.floats(0.0, 0.7),
+       beta=st.floats(1.0, 100.0))
+def test_envelope_is_the_linear_percentile_over_the_active_cells(gap_tables, x, y, hw, beta):
+    """The table layout the envelope reads: slopes (nx, ny, N, K, 3J), sorted along N; the
+    envelope is numpy's 'linear' percentile of each active cell's slope set, maxed over the
+    active cells."""
+    slopes = np.asarray(gap_tables.slopes)
+    assert np.all(np.diff(slopes, axis=2) >= 0)
+    w = window_size(0.5, 0.7)
+    xh = jnp.asarray([x, y])
+    env, _ = envelope(stack([gap_tables]), 0, xh, hw, beta, w)
+    start, mask, _ = active_window(gap_tables.origin, gap_tables.cell, slopes.shape[:2], xh, hw, w)
+    (i0, j0), mask = np.asarray(start), np.asarray(mask)
+    window = slopes[i0:i0 + w, j0:j0 + w]  # (w, w, N, K, 3J)
+    pct = np.percentile(window, beta, axis=2, method="linear")  # (w, w, K, 3J)
+    want = np.max(np.where(mask[:, :, None, None], pct, 0.0), axis=(0, 1))
+    np.testing.assert_allclose(np.asarray(env), want, rtol=1e-5, atol=1e-6)
+
+
 @settings(max_examples=30, deadline=None)
 @given(st.integers(1, 40), st.integers(0, 2**31 - 1), st.booleans())
 def test_sort_rows_is_a_sort(n, seed, ties):

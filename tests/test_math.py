@@ -34,8 +34,18 @@ def test_first_argmin_equals_jnp_argmin(dtype, data):
     values = st.one_of(st.sampled_from([1.0, -2.5, 3.0]), SPECIAL,
                        st.floats(width=32, allow_subnormal=False))
     x = data.draw(hnp.arrays(dtype, st.integers(1, 12), elements=values))
-    got = int(first_argmin(jnp.asarray(x)))
-    assert got == int(jnp.argmin(jnp.asarray(x))), x
+    got, want = first_argmin(jnp.asarray(x)), jnp.argmin(jnp.asarray(x))
+    assert int(got) == int(want) and got.dtype == want.dtype, x
+
+
+def test_first_argmin_under_jit_and_vmap():
+    """As metrics.closest_pair runs it: batched rows in a jitted program."""
+    import jax
+
+    x = jnp.asarray([[3.0, 1.0, 1.0, 2.0], [np.nan, 0.0, np.nan, -1.0], [-0.0, 0.0, 5.0, np.inf],
+                     [np.inf, np.inf, np.inf, np.inf]])
+    got = jax.jit(jax.vmap(first_argmin))(x)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(jnp.argmin(x, axis=1)))
 
 
 @settings(max_examples=100, deadline=None)
