@@ -549,9 +549,7 @@ class _Round(NamedTuple):
     mu: jax.Array  # () QP: the multiplier of the winner's projection row (min-max: unused)
     u: jax.Array  # (2,) QP: the round's solution; min-max: the least violating one so far
     worst: jax.Array  # () min-max: the worst raw violation of every row at u
-    badness: jax.Array  # (K,) how binding each row is at the round's solution (for the swap)
-    violated: jax.Array  # (K,) rows that the round's solution violates
-    n_keep: jax.Array  # () rows of W that the next swap keeps
+    key: jax.Array  # (K,) the next working set's ranking of the rows (_swap_key)
     done: jax.Array  # () the phase has concluded (certified, or the relaxation is infeasible)
     certified: jax.Array  # () its result is exact for ALL rows
     rounds: jax.Array  # () int32
@@ -571,30 +569,33 @@ def _members(W, K):
     return jnp.any(W[:, None] == jnp.arange(K)[None, :], 0)
 
 
-def _swap(s: _Round):
-    """Next working set: the ``n_keep`` rows of ``W`` with the largest ``badness`` stay, the
-    most violated rows come in, other rows of ``W`` fill what is left; -> ``(k,)`` int32."""
-    K, k = s.badness.shape[0], s.W.shape[0]
-    hot = s.W[:, None] == jnp.arange(K)[None, :]
-    bad_w = jnp.sum(jnp.where(hot, s.badness[None, :], 0.0), 1)
+def _swap_key(W, badness, violated, n_keep):
+    """The ranking whose ``k`` largest rows (:func:`_top`) are the next working set after one
+    on ``W`` ``(k,)``: the ``n_keep`` rows of ``W`` with the largest ``badness`` ``(K,)`` stay,
+    the ``violated`` rows come in, most violated first, other rows of ``W`` fill what is
+    left; -> ``(K,)``."""
+    K, k = badness.shape[0], W.shape[0]
+    hot = W[:, None] == jnp.arange(K)[None, :]
+    bad_w = jnp.sum(jnp.where(hot, badness[None, :], 0.0), 1)
     slot = np.arange(k)
     ahead = (bad_w[None, :] > bad_w[:, None]) | ((bad_w[None, :] == bad_w[:, None])
                                                   & (slot[None, :] < slot[:, None]))
-    slot_key = jnp.where(jnp.sum(ahead, 1) < s.n_keep, 4.0, 1.0)
-    pos = jnp.maximum(s.badness, 0.0)
-    key = jnp.where(s.violated, 2.0 + pos / (1.0 + pos), 0.0)
-    key = jnp.maximum(key, jnp.max(jnp.where(hot, slot_key[:, None], 0.0), 0))
-    return _top(key, k)
+    slot_key = jnp.where(jnp.sum(ahead, 1) < n_keep, jnp.asarray(4.0, badness.dtype), 1.0)
+    pos = jnp.maximum(badness, 0.0)
+    key = jnp.where(violated, 2.0 + pos / (1.0 + pos), 0.0)
+    return jnp.maximum(key, jnp.max(jnp.where(hot, slot_key[:, None], 0.0), 0))
 
 
-def _rounds(solve, first, args, init, max_rounds):
-    """``solve(args, state, W)`` on the working set ``first(args, init)``, then on swapped
-    working sets, while not done. Under ``vmap`` each round (the first working set's choice
-    included) runs on the instances still in the loop only (:func:`calm_jax.lanes.while_live`),
-    and not at all when every instance starts done."""
-    return while_live(lambda s: ~s.done & (s.rounds < max_rounds),
-                      lambda a, s: solve(a, s, jnp.where(s.rounds == 0, first(a, s), _swap(s))),
-                      args, init)
+def _rounds(solve, first, args, init, max_rounds, k):
+    """``solve(args, state, W)`` on the working set of the ``k`` rows that rank highest by
+    ``first(args, init)`` ``(K,)``, then by each round's ``key``, while not done. (One
+    :func:`_top` per round serves both rankings.) Under ``vmap`` each round (the first working
+    set's choice included) runs on the instances still in the loop only
+    (:func:`calm_jax.lanes.while_live`), and not at all when every instance starts done."""
+    def round_(a, s):
+        return solve(a, s, _top(jnp.where(s.rounds == 0, first(a, s), s.key), k))
+
+    return while_live(lambda s: ~s.done & (s.rounds < max_rounds), round_, args, init)
 
 
 def _qp_phase(rows, faces, u_nom, box, k, box_ok, rtol, projection_steps, max_rounds):
@@ -619,18 +620,17 @@ def _qp_phase(rows, faces, u_nom, box, k, box_ok, rtol, projection_steps, max_ro
         violated = slack < -tol
         optimal = ~jnp.any(violated)
         done = optimal | jnp.any(violated & _members(W, rows.c.shape[0]))
-        return _Round(W, group, index, mu_k, u, s.worst, -slack, violated, s.n_keep, done,
-                      optimal, s.rounds + 1, s.anchor)
+        return _Round(W, group, index, mu_k, u, s.worst, _swap_key(W, -slack, violated, 2),
+                      done, optimal, s.rounds + 1, s.anchor)
 
     def first(a, s):  # s.u is clip(u_nom)
-        return _top(-_norm_slack(a[0], s.u, rtol)[0], k)
+        return -_norm_slack(a[0], s.u, rtol)[0]
 
     K = rows.c.shape[0]
     init = _Round(jnp.zeros((k,), jnp.int32), zero, zero, jnp.zeros((), u_nom.dtype),
-                  box.clip(u_nom), jnp.zeros((), u_nom.dtype),
-                  jnp.zeros((K,), u_nom.dtype), jnp.zeros((K,), bool), jnp.asarray(2, jnp.int32),
+                  box.clip(u_nom), jnp.zeros((), u_nom.dtype), jnp.zeros((K,), u_nom.dtype),
                   box_ok, box_ok, zero, zero)
-    return _rounds(solve, first, (rows, faces, u_nom, box), init, max_rounds)
+    return _rounds(solve, first, (rows, faces, u_nom, box), init, max_rounds, k)
 
 
 def _qp_winner(qp: _Round, rows, faces, u_nom, box):
@@ -675,8 +675,7 @@ def _minmax_phase(rows, u0, box, k, skip, rtol, max_rounds):
 
     def first(a, s):  # s.u is u0
         rows = a[0]
-        return _top(jnp.where(constant(rows), -jnp.inf,
-                              -_norm_slack(rows, s.u, rtol)[0] * rows.scale), k)
+        return jnp.where(constant(rows), -jnp.inf, -_norm_slack(rows, s.u, rtol)[0] * rows.scale)
 
     @jax.named_scope("minmax_round")
     def solve(a, s, W):
@@ -705,13 +704,13 @@ def _minmax_phase(rows, u0, box, k, skip, rtol, max_rounds):
         worst = jnp.max(raw)
         better = done | (worst < s.worst)
         return _Round(W, group, index, s.mu, jnp.where(better, u, s.u),
-                      jnp.where(better, worst, s.worst), raw, violated, n_keep, done, done,
-                      s.rounds + 1, anchor)
+                      jnp.where(better, worst, s.worst), _swap_key(W, raw, violated, n_keep), done,
+                      done, s.rounds + 1, anchor)
 
     init = _Round(jnp.zeros((k,), jnp.int32), zero, zero, jnp.zeros((), u0.dtype), u0,
-                  jnp.asarray(jnp.inf, u0.dtype), jnp.zeros((K,), u0.dtype),
-                  jnp.zeros((K,), bool), zero, skip, skip, zero, zero)
-    return _rounds(solve, first, (rows, box), init, max_rounds)
+                  jnp.asarray(jnp.inf, u0.dtype), jnp.zeros((K,), u0.dtype), skip, skip, zero,
+                  zero)
+    return _rounds(solve, first, (rows, box), init, max_rounds, k)
 
 
 def _as_box(box, dtype):
