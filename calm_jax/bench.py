@@ -9,6 +9,7 @@ runs after every row is timed, so it enters no row's figure).
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 import platform
 import statistics
@@ -104,26 +105,62 @@ def _print_profile(prof: dict, top: int = 6) -> None:
         flush=True)
 
 
-def bench_filter(k: int, batch: int, repeats: int) -> dict:
-    """Filter solves per second for K constraint rows (b = 0 and b > 0) at one batch size."""
+PAD_BASE = 8
+"""Rows of the instances that ``bench_filter`` pads to each larger K (``padded_*`` figures)."""
+
+
+def filter_instances(k: int, batch: int):
+    """The bench's random filter instances with K rows of unit gradient: ``u_nom`` ``(B, 2)``,
+    ``G`` ``(B, K, 2)``, ``c`` ``(B, K)`` and the ``b > 0`` set's ``b`` ``(B, K)``. They get
+    harder with K (at K = 30 almost none is feasible: the min-max phase runs)."""
     rng = np.random.default_rng(0)
     th = rng.uniform(0, 2 * np.pi, (batch, k))
-    G = jnp.asarray(np.stack([np.cos(th), np.sin(th)], -1))
-    c = jnp.asarray(rng.uniform(-1.0, 0.3, (batch, k)))
-    u_nom = jnp.asarray(rng.uniform(-1, 1, (batch, 2)))
+    G = np.stack([np.cos(th), np.sin(th)], -1)
+    c = rng.uniform(-1.0, 0.3, (batch, k))
+    u_nom = rng.uniform(-1, 1, (batch, 2))
+    return u_nom, G, c, rng.uniform(0, 0.3, (batch, k))
+
+
+def padded_instances(k: int, batch: int, base: int = PAD_BASE):
+    """:func:`filter_instances` of ``base`` rows with ``k - base`` rows added that no input in
+    the box ``|u_i| <= 1`` activates (``c = -5`` < ``G . u - b ||u||`` there): the same
+    problems, with the same solutions, feasibility and rounds, on K rows. The cost per row at
+    a fixed difficulty."""
+    u_nom, G, c, b = filter_instances(base, batch)
+    rng = np.random.default_rng(1)
+    th = rng.uniform(0, 2 * np.pi, (batch, k - base))
+    return (u_nom, np.concatenate([G, np.stack([np.cos(th), np.sin(th)], -1)], 1),
+            np.concatenate([c, np.full((batch, k - base), -5.0)], 1),
+            np.concatenate([b, rng.uniform(0, 0.3, (batch, k - base))], 1))
+
+
+def bench_filter(k: int, batch: int, repeats: int) -> dict:
+    """Filter solves per second for K constraint rows (b = 0 and b > 0) at one batch size on
+    :func:`filter_instances`; for K > PAD_BASE also on :func:`padded_instances` and their
+    PAD_BASE-row originals, timed interleaved with them (``padded_*``, ``base_*``), and the
+    cost ratio of the two (``padded_*_cost_ratio``: 1 is flat in K)."""
     out = {"K": k, "batch": batch}
 
     def solve(u, g, cc, bb=None):  # b = None: the exact half-plane QP (b known to be zero)
         return safety_filter(u, g, cc, 1.0, bb)  # the rollout's default working set
 
-    for name, b in (("b0", None), ("b_pos", jnp.asarray(rng.uniform(0, 0.3, (batch, k))))):
-        args = shard_runs((u_nom, G, c) + (() if b is None else (b,)))  # as the rollout's
-        fn = jax.jit(per_device(jax.vmap(solve), batch, (True,) * len(args)))
-        t0 = time.perf_counter()
-        compiled = fn.lower(*args).compile()
-        out[f"{name}_compile_s"] = time.perf_counter() - t0
-        run = _timed(compiled, *args, repeats=repeats)
-        out[f"{name}_solves_per_s"] = batch / run
+    sets = {"": filter_instances(k, batch)}
+    if k > PAD_BASE:
+        sets.update(base_=filter_instances(PAD_BASE, batch), padded_=padded_instances(k, batch))
+    for name, n_args in (("b0", 3), ("b_pos", 4)):  # b = 0 as None: half-planes
+        calls = {}
+        for prefix, inst in sets.items():
+            args = shard_runs(tuple(jnp.asarray(x) for x in inst[:n_args]))
+            fn = jax.jit(per_device(jax.vmap(solve), batch, (True,) * n_args))
+            t0 = time.perf_counter()
+            compiled = fn.lower(*args).compile()
+            out[f"{prefix}{name}_compile_s"] = time.perf_counter() - t0
+            calls[prefix] = functools.partial(compiled, *args)
+        seconds = _timed_together(calls, repeats=repeats)
+        for prefix, t in seconds.items():
+            out[f"{prefix}{name}_solves_per_s"] = batch / t
+        if k > PAD_BASE:
+            out[f"padded_{name}_cost_ratio"] = seconds["padded_"] / seconds["base_"]
     return out
 
 
@@ -269,12 +306,15 @@ def main(argv=None) -> None:
     if a.filter_k:
         print(f"\nfilter alone, batch {a.filter_batch}, working set 4, split over "
               f"{jax.device_count()} device(s) as the rollout's batch:")
-        print(f"{'K':>4}{'b=0 M solves/s':>16}{'b>0 M solves/s':>16}")
+        print(f"{'K':>4}{'b=0 M solves/s':>16}{'b>0 M solves/s':>16}"
+              f"   K = {PAD_BASE} padded to K, cost / K = {PAD_BASE}'s: b=0, b>0")
         for k in (int(x) for x in a.filter_k.split(",")):
             f = bench_filter(k, a.filter_batch, a.repeats)
             frows.append(f)
+            padded = "".join(f"{f[f'padded_{n}_cost_ratio']:>9.2f}"
+                             for n in ("b0", "b_pos") if f"padded_{n}_cost_ratio" in f)
             print(f"{k:>4}{f['b0_solves_per_s'] / 1e6:>16.3f}"
-                  f"{f['b_pos_solves_per_s'] / 1e6:>16.3f}", flush=True)
+                  f"{f['b_pos_solves_per_s'] / 1e6:>16.3f}{padded}", flush=True)
     crows = []
     if a.compare:
         for k in (int(x) for x in (a.filter_k or "2,8,30").split(",")):

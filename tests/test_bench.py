@@ -4,16 +4,20 @@ import json
 import os
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from calm_jax import bench, profiling
+from calm_jax.filter import safety_filter
 
 
 def test_bench_writes_json(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # main() may extend it
     out = tmp_path / "bench.json"
-    bench.main(["--batches", "2", "--robots", "r0", "--steps", "4", "--filter-k", "2",
-                "--filter-batch", "8", "--repeats", "1", "--profile", "--json", str(out)])
+    bench.main(["--batches", "2", "--robots", "r0", "--steps", "4", "--filter-k",
+                str(bench.PAD_BASE + 1), "--filter-batch", "8", "--repeats", "1", "--profile",
+                "--json", str(out)])
     data = json.loads(out.read_text())
     (row,) = data["rollout"]
     assert row["batch"] == 2 and row["steps"] == 4 and row["robot_steps_per_s"] > 0
@@ -24,7 +28,10 @@ def test_bench_writes_json(tmp_path, capsys, monkeypatch):
     assert abs(sum(parts.values()) - 1.0) < 1e-9 and row["profile"]["kernel_ms"] > 0
     assert all(k["part"] in parts and k["count"] >= 1 for k in row["profile"]["kernels"])
     (f,) = data["filter"]
-    assert f["K"] == 2 and f["b0_solves_per_s"] > 0 and f["b_pos_solves_per_s"] > 0
+    assert f["K"] == bench.PAD_BASE + 1
+    for name in ("b0", "b_pos"):  # K rows, and PAD_BASE rows alone and padded to K
+        assert all(f[f"{p}{name}_solves_per_s"] > 0 for p in ("", "base_", "padded_"))
+        assert f[f"padded_{name}_cost_ratio"] > 0
     assert data["backend"] and data["jax"] and data["compare"] == []
     printed = capsys.readouterr().out
     assert "M steps/s" in printed and "parts: " in printed
@@ -54,3 +61,17 @@ def test_cbfpy_comparison_agrees():
         if f"cbfpy_{backend}_error" not in row:
             assert row[f"cbfpy_{backend}_compared"] > 0
             assert row[f"cbfpy_{backend}_max_abs_diff"] < 0.05
+
+
+def test_padded_instances_are_the_same_problems():
+    """The padded rows (the bench's cost per row at a fixed difficulty) never enter: the same
+    input, flags and rounds as on the base instances, with b = 0 and b > 0."""
+    base = [jnp.asarray(x) for x in bench.filter_instances(bench.PAD_BASE, 64)]
+    padded = [jnp.asarray(x) for x in bench.padded_instances(bench.PAD_BASE + 9, 64)]
+    assert padded[1].shape == (64, bench.PAD_BASE + 9, 2)
+    solve = jax.jit(jax.vmap(lambda u, g, c, *b: safety_filter(u, g, c, 1.0, *b)))
+    for n in (3, 4):  # b = 0 (no b), b > 0
+        r, r_pad = solve(*base[:n]), solve(*padded[:n])
+        for field in ("u", "feasible", "rounds"):
+            np.testing.assert_array_equal(getattr(r_pad, field), getattr(r, field))
+        assert 0.1 < float(jnp.mean(r.feasible)) < 0.9  # both feasible and infeasible problems
