@@ -2,7 +2,8 @@
 
 Compile seconds are timed separately (``lower().compile()``, after JAX's caches are cleared:
 each row's trace, lowering and XLA compile, cold); run seconds are medians over repeats after
-``block_until_ready``. Peak memory is the process's peak resident set size (``--profile``
+``block_until_ready`` (a call shorter than ``MIN_SAMPLE_S`` is repeated back to back within a
+sample). Peak memory is the process's peak resident set size (``--profile``
 runs after every row is timed, so it enters no row's figure).
 """
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 import argparse
 import functools
 import itertools
+import math
 import platform
 import statistics
 import sys
@@ -34,16 +36,30 @@ def _timed(fn, *args, repeats: int):
     return _timed_together({None: fn}, *args, repeats=repeats)[None]
 
 
+MIN_SAMPLE_S = 0.05
+"""Shortest timing sample: a call shorter than this (the filter alone: a few ms) is repeated
+back to back within each sample, so the machine's jitter of a millisecond or so does not set
+the median."""
+
+
 def _timed_together(fns: dict, *args, repeats: int) -> dict:
     """Median seconds per call of each of ``fns`` on ``args``, timed interleaved (each round
-    calls every function once), so that a change in the machine's speed during the run shifts
-    them all alike and their ratios stay fair."""
+    takes one sample of every function), so that a change in the machine's speed during the
+    run shifts them all alike and their ratios stay fair. A sample is as many calls as make up
+    MIN_SAMPLE_S (by a first, untimed call)."""
+    calls = {}
+    for name, fn in fns.items():
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        calls[name] = max(1, math.ceil(MIN_SAMPLE_S / max(time.perf_counter() - t0, 1e-6)))
     times = {name: [] for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
             t0 = time.perf_counter()
-            jax.block_until_ready(fn(*args))
-            times[name].append(time.perf_counter() - t0)
+            for _ in range(calls[name]):
+                out = fn(*args)
+            jax.block_until_ready(out)
+            times[name].append((time.perf_counter() - t0) / calls[name])
     return {name: statistics.median(t) for name, t in times.items()}
 
 
