@@ -56,9 +56,7 @@ def _timed_together(fns: dict, *args, repeats: int) -> dict:
     for _ in range(repeats):
         for name, fn in fns.items():
             t0 = time.perf_counter()
-            for _ in range(calls[name]):
-                out = fn(*args)
-            jax.block_until_ready(out)
+            jax.block_until_ready([fn(*args) for _ in range(calls[name])])
             times[name].append((time.perf_counter() - t0) / calls[name])
     return {name: statistics.median(t) for name, t in times.items()}
 
@@ -140,8 +138,9 @@ def filter_instances(k: int, batch: int):
 def padded_instances(k: int, batch: int, base: int = PAD_BASE):
     """:func:`filter_instances` of ``base`` rows with ``k - base`` rows added that no input in
     the box ``|u_i| <= 1`` activates (``c = -5`` < ``G . u - b ||u||`` there): the same
-    problems, with the same solutions, feasibility and rounds, on K rows. The cost per row at
-    a fixed difficulty."""
+    problems on K rows, with the same solutions and feasibility. The cost per row at a fixed
+    difficulty. (Rounds differ in about 1 % of the instances: normalised, an added row's slack
+    is near 1, below some of the base rows', so it can enter the first working set.)"""
     u_nom, G, c, b = filter_instances(base, batch)
     rng = np.random.default_rng(1)
     th = rng.uniform(0, 2 * np.pi, (batch, k - base))
@@ -154,7 +153,8 @@ def bench_filter(k: int, batch: int, repeats: int) -> dict:
     """Filter solves per second for K constraint rows (b = 0 and b > 0) at one batch size on
     :func:`filter_instances`; for K > PAD_BASE also on :func:`padded_instances` and their
     PAD_BASE-row originals, timed interleaved with them (``padded_*``, ``base_*``), and the
-    cost ratio of the two (``padded_*_cost_ratio``: 1 is flat in K)."""
+    cost ratio of the two (``padded_*_cost_ratio``: 1 is flat in K). ``*_mean_rounds``: the
+    working-set rounds per instance of each set."""
     out = {"K": k, "batch": batch}
 
     def solve(u, g, cc, bb=None):  # b = None: the exact half-plane QP (b known to be zero)
@@ -172,6 +172,7 @@ def bench_filter(k: int, batch: int, repeats: int) -> dict:
             compiled = fn.lower(*args).compile()
             out[f"{prefix}{name}_compile_s"] = time.perf_counter() - t0
             calls[prefix] = functools.partial(compiled, *args)
+            out[f"{prefix}{name}_mean_rounds"] = float(jnp.mean(calls[prefix]().rounds))
         seconds = _timed_together(calls, repeats=repeats)
         for prefix, t in seconds.items():
             out[f"{prefix}{name}_solves_per_s"] = batch / t

@@ -31,7 +31,7 @@ def test_bench_writes_json(tmp_path, capsys, monkeypatch):
     assert f["K"] == bench.PAD_BASE + 1
     for name in ("b0", "b_pos"):  # K rows, and PAD_BASE rows alone and padded to K
         assert all(f[f"{p}{name}_solves_per_s"] > 0 for p in ("", "base_", "padded_"))
-        assert f[f"padded_{name}_cost_ratio"] > 0
+        assert f[f"padded_{name}_cost_ratio"] > 0 and f[f"padded_{name}_mean_rounds"] >= 0
     assert data["backend"] and data["jax"] and data["compare"] == []
     printed = capsys.readouterr().out
     assert "M steps/s" in printed and "parts: " in printed
@@ -64,14 +64,18 @@ def test_cbfpy_comparison_agrees():
 
 
 def test_padded_instances_are_the_same_problems():
-    """The padded rows (the bench's cost per row at a fixed difficulty) never enter: the same
-    input, flags and rounds as on the base instances, with b = 0 and b > 0."""
-    base = [jnp.asarray(x) for x in bench.filter_instances(bench.PAD_BASE, 64)]
-    padded = [jnp.asarray(x) for x in bench.padded_instances(bench.PAD_BASE + 9, 64)]
-    assert padded[1].shape == (64, bench.PAD_BASE + 9, 2)
+    """The padded rows (the bench's cost per row at a fixed difficulty) never enter the
+    solution: the same input and flags as on the base instances, with b = 0 and b > 0, and
+    about the same rounds (an added row can enter a first working set)."""
+    n = 1024
+    base = [jnp.asarray(x) for x in bench.filter_instances(bench.PAD_BASE, n)]
+    padded = [jnp.asarray(x) for x in bench.padded_instances(bench.PAD_BASE + 22, n)]
+    assert padded[1].shape == (n, bench.PAD_BASE + 22, 2)
     solve = jax.jit(jax.vmap(lambda u, g, c, *b: safety_filter(u, g, c, 1.0, *b)))
-    for n in (3, 4):  # b = 0 (no b), b > 0
-        r, r_pad = solve(*base[:n]), solve(*padded[:n])
-        for field in ("u", "feasible", "rounds"):
-            np.testing.assert_array_equal(getattr(r_pad, field), getattr(r, field))
+    for n_args in (3, 4):  # b = 0 (no b), b > 0
+        r, r_pad = solve(*base[:n_args]), solve(*padded[:n_args])
+        np.testing.assert_array_equal(r_pad.feasible, r.feasible)
+        np.testing.assert_allclose(r_pad.u, r.u, rtol=0, atol=1e-5)
         assert 0.1 < float(jnp.mean(r.feasible)) < 0.9  # both feasible and infeasible problems
+        assert np.mean(r_pad.rounds != r.rounds) < 0.03
+        assert abs(float(jnp.mean(r_pad.rounds)) / float(jnp.mean(r.rounds)) - 1) < 0.02
