@@ -564,18 +564,19 @@ def _norm_slack(rows, u, rtol):
     return slack, rtol * (1.0 / rows.scale + jnp.abs(rows.c) + (rows.g_norm + rows.b) * n)
 
 
-def _members(W, K):
-    """``(K,)`` bool: which rows are in ``W``."""
-    return jnp.any(W[:, None] == jnp.arange(K)[None, :], 0)
+def _one_hot(W, K):
+    """``(k, K)`` bool: slot ``i`` of the working set ``W`` ``(k,)`` holds row ``j``; its
+    ``any`` over the slots says which rows are in ``W``."""
+    return W[:, None] == jnp.arange(K)[None, :]
 
 
-def _swap_key(W, badness, violated, n_keep):
+def _swap_key(hot, badness, violated, n_keep):
     """The ranking whose ``k`` largest rows (:func:`_top`) are the next working set after one
-    on ``W`` ``(k,)``: the ``n_keep`` rows of ``W`` with the largest ``badness`` ``(K,)`` stay,
-    the ``violated`` rows come in, most violated first, other rows of ``W`` fill what is
-    left; -> ``(K,)``."""
-    K, k = badness.shape[0], W.shape[0]
-    hot = W[:, None] == jnp.arange(K)[None, :]
+    on ``hot`` (:func:`_one_hot` of it): the ``n_keep`` rows of the working set with the
+    largest ``badness`` ``(K,)`` stay, the ``violated`` rows come in, most violated first,
+    other rows of the working set fill what is left; -> ``(K,)``, in ``badness``'s dtype (it
+    is carried between rounds)."""
+    k = hot.shape[0]
     bad_w = jnp.sum(jnp.where(hot, badness[None, :], 0.0), 1)
     slot = np.arange(k)
     ahead = (bad_w[None, :] > bad_w[:, None]) | ((bad_w[None, :] == bad_w[:, None])
@@ -619,8 +620,9 @@ def _qp_phase(rows, faces, u_nom, box, k, box_ok, rtol, projection_steps, max_ro
         slack, tol = _norm_slack(rows, u, rtol)
         violated = slack < -tol
         optimal = ~jnp.any(violated)
-        done = optimal | jnp.any(violated & _members(W, rows.c.shape[0]))
-        return _Round(W, group, index, mu_k, u, s.worst, _swap_key(W, -slack, violated, 2),
+        hot = _one_hot(W, rows.c.shape[0])
+        done = optimal | jnp.any(violated & jnp.any(hot, 0))
+        return _Round(W, group, index, mu_k, u, s.worst, _swap_key(hot, -slack, violated, 2),
                       done, optimal, s.rounds + 1, s.anchor)
 
     def first(a, s):  # s.u is clip(u_nom)
@@ -696,7 +698,8 @@ def _minmax_phase(rows, u0, box, k, skip, rtol, max_rounds):
         u = box.clip(_take_candidate(cx, cy, index))
         slack, tol = _norm_slack(rows, u, rtol)
         raw, tol = -slack * rows.scale, tol * rows.scale
-        in_w = _members(W, K)
+        hot = _one_hot(W, K)
+        in_w = jnp.any(hot, 0)
         t_w = jnp.max(jnp.where(in_w, raw, -jnp.inf))
         violated = raw > t_w + tol
         done = ~jnp.any(violated)
@@ -704,8 +707,8 @@ def _minmax_phase(rows, u0, box, k, skip, rtol, max_rounds):
         worst = jnp.max(raw)
         better = done | (worst < s.worst)
         return _Round(W, group, index, s.mu, jnp.where(better, u, s.u),
-                      jnp.where(better, worst, s.worst), _swap_key(W, raw, violated, n_keep), done,
-                      done, s.rounds + 1, anchor)
+                      jnp.where(better, worst, s.worst), _swap_key(hot, raw, violated, n_keep),
+                      done, done, s.rounds + 1, anchor)
 
     init = _Round(jnp.zeros((k,), jnp.int32), zero, zero, jnp.zeros((), u0.dtype), u0,
                   jnp.asarray(jnp.inf, u0.dtype), jnp.zeros((K,), u0.dtype), skip, skip, zero,
