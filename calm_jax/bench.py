@@ -1,10 +1,11 @@
 """``calm-jax-bench``: throughput of the jitted batched rollout and of the filter alone.
 
-Compile seconds are timed separately (``lower().compile()``, after JAX's caches are cleared:
-each row's trace, lowering and XLA compile, cold); run seconds are medians over repeats after
-``block_until_ready`` (a call shorter than ``MIN_SAMPLE_S`` is repeated back to back within a
-sample). Peak memory is the process's peak resident set size (``--profile``
-runs after every row is timed, so it enters no row's figure).
+Compile seconds are timed separately (``lower().compile()``; for each rollout row after JAX's
+caches are cleared: its trace, lowering and XLA compile, cold; the filter alone compiles once
+per shape); run seconds are medians over repeats after ``block_until_ready`` (a call shorter
+than ``MIN_SAMPLE_S`` is repeated back to back within a sample). Peak memory is the process's
+peak resident set size (``--profile`` compiles its rollouts again after every row is timed, so
+it enters no row's figure).
 """
 
 from __future__ import annotations
@@ -31,11 +32,6 @@ from calm_jax.rollout import batch_rollout
 from calm_jax.runtime import peak_rss_mib
 from calm_jax.sharding import per_device, shard_runs, stack_params
 
-
-def _timed(fn, *args, repeats: int):
-    return _timed_together({None: fn}, *args, repeats=repeats)[None]
-
-
 MIN_SAMPLE_S = 0.05
 """Shortest timing sample: a call shorter than this (the filter alone: a few ms) is repeated
 back to back within each sample, so the machine's jitter of a millisecond or so does not set
@@ -61,48 +57,54 @@ def _timed_together(fns: dict, *args, repeats: int) -> dict:
     return {name: statistics.median(t) for name, t in times.items()}
 
 
+def _timed(fn, *args, repeats: int):
+    return _timed_together({None: fn}, *args, repeats=repeats)[None]
+
+
 PROFILE_MAX_ROBOT_STEPS = 2**19
 """Largest batch x steps that ``--profile`` traces: the profiler holds every kernel event in
 memory, about 6 KB per robot-step (1.3-1.6 GiB for Gap / Cluttered R2 at 1024 x 250)."""
 
 
-def bench_rollout(world: str, robot: str, batch: int, steps: int, repeats: int,
-                  dynamics: str = "single_integrator", programs: list | None = None) -> dict:
-    """Robot-steps per second of one robot variant and dynamics in one world at one batch
-    size. Compile seconds are those of ``lower().compile()`` with whatever JAX has cached
-    (:func:`main` clears its caches first). With ``programs`` (a list), the row, its compiled
-    rollout and its arguments are appended to it, for :func:`profile_rows`."""
+def _rollout_program(world: str, robot: str, batch: int, steps: int, dynamics: str):
+    """The batched rollout of one robot variant and dynamics in one world, compiled with
+    whatever JAX has cached; -> ``(compiled, args, n_steps, compile seconds)``."""
     cfg = C.replace(C.Config(), **{"world.name": world, "robot.name": robot,
                                    "dynamics.name": dynamics, "sim.horizon": steps * 0.02})
     g = sweep.seed_group(cfg, batch)
-    params = stack_params(g.params)
-    fn = batch_rollout(g.static)
+    args = (g.worlds, g.tables, stack_params(g.params))
     t0 = time.perf_counter()
-    compiled = fn.lower(g.worlds, g.tables, params).compile()
-    compile_s = time.perf_counter() - t0
-    run_s = _timed(compiled, g.worlds, g.tables, params, repeats=repeats)
-    out = {"world": world, "robot": robot, "dynamics": dynamics, "batch": batch,
-           "steps": g.static.n_steps,
-           "compile_s": compile_s, "run_s": run_s,
-           "robot_steps_per_s": batch * g.static.n_steps / run_s,
-           "peak_rss_mib": peak_rss_mib()}
-    if programs is not None:
-        programs.append((out, compiled, (g.worlds, g.tables, params)))
-    return out
+    compiled = batch_rollout(g.static).lower(*args).compile()
+    return compiled, args, g.static.n_steps, time.perf_counter() - t0
 
 
-def profile_rows(programs: list) -> None:
+def bench_rollout(world: str, robot: str, batch: int, steps: int, repeats: int,
+                  dynamics: str = "single_integrator") -> dict:
+    """Robot-steps per second of one robot variant and dynamics in one world at one batch
+    size. Compile seconds are those of ``lower().compile()`` with whatever JAX has cached
+    (:func:`main` clears its caches first)."""
+    compiled, args, n_steps, compile_s = _rollout_program(world, robot, batch, steps, dynamics)
+    run_s = _timed(compiled, *args, repeats=repeats)
+    return {"world": world, "robot": robot, "dynamics": dynamics, "batch": batch,
+            "steps": n_steps, "compile_s": compile_s, "run_s": run_s,
+            "robot_steps_per_s": batch * n_steps / run_s, "peak_rss_mib": peak_rss_mib()}
+
+
+def profile_rows(rows: list) -> None:
     """Add each row's ``profile`` (:func:`calm_jax.profiling.profile` of one call) to the rows
-    of ``programs`` (from :func:`bench_rollout`) of at most :data:`PROFILE_MAX_ROBOT_STEPS`,
-    printing each; run after every row is timed, so that no row's peak memory includes the
-    profiler's. A profile that fails is reported in the row (``profile_error``), not raised."""
-    for row, compiled, args in programs:
+    (from :func:`bench_rollout`) of at most :data:`PROFILE_MAX_ROBOT_STEPS`, printing each.
+    Each rollout is compiled again here, after every row is timed, so that no row's peak
+    memory includes the profiler's or a held program's. A profile that fails is reported in
+    the row (``profile_error``), not raised."""
+    for row in rows:
         name = f"{row['dynamics']} {row['world']} {row['robot']} batch {row['batch']}"
         if row["batch"] * row["steps"] > PROFILE_MAX_ROBOT_STEPS:
             print(f"{name}: not profiled (batch x steps above {PROFILE_MAX_ROBOT_STEPS}: the "
                   "trace would not fit in memory)")
             continue
         try:
+            compiled, args, _, _ = _rollout_program(row["world"], row["robot"], row["batch"],
+                                                    row["steps"], row["dynamics"])
             row["profile"] = profiling.profile(compiled, args)
         except Exception as e:  # (the timed figures are kept whatever the profiler does)
             row["profile_error"] = f"{type(e).__name__}: {e}"
@@ -123,13 +125,18 @@ PAD_BASE = 8
 """Rows of the instances that ``bench_filter`` pads to each larger K (``padded_*`` figures)."""
 
 
+def _unit_rows(rng, shape):
+    """Constraint gradients of unit length in uniformly random directions -> ``shape + (2,)``."""
+    th = rng.uniform(0, 2 * np.pi, shape)
+    return np.stack([np.cos(th), np.sin(th)], -1)
+
+
 def filter_instances(k: int, batch: int):
     """The bench's random filter instances with K rows of unit gradient: ``u_nom`` ``(B, 2)``,
     ``G`` ``(B, K, 2)``, ``c`` ``(B, K)`` and the ``b > 0`` set's ``b`` ``(B, K)``. They get
     harder with K (at K = 30 almost none is feasible: the min-max phase runs)."""
     rng = np.random.default_rng(0)
-    th = rng.uniform(0, 2 * np.pi, (batch, k))
-    G = np.stack([np.cos(th), np.sin(th)], -1)
+    G = _unit_rows(rng, (batch, k))
     c = rng.uniform(-1.0, 0.3, (batch, k))
     u_nom = rng.uniform(-1, 1, (batch, 2))
     return u_nom, G, c, rng.uniform(0, 0.3, (batch, k))
@@ -143,23 +150,25 @@ def padded_instances(k: int, batch: int, base: int = PAD_BASE):
     is near 1, below some of the base rows', so it can enter the first working set.)"""
     u_nom, G, c, b = filter_instances(base, batch)
     rng = np.random.default_rng(1)
-    th = rng.uniform(0, 2 * np.pi, (batch, k - base))
-    return (u_nom, np.concatenate([G, np.stack([np.cos(th), np.sin(th)], -1)], 1),
+    return (u_nom, np.concatenate([G, _unit_rows(rng, (batch, k - base))], 1),
             np.concatenate([c, np.full((batch, k - base), -5.0)], 1),
             np.concatenate([b, rng.uniform(0, 0.3, (batch, k - base))], 1))
 
 
-def bench_filter(k: int, batch: int, repeats: int) -> dict:
+def _solve(u, g, cc, bb=None):  # b = None: the exact half-plane QP (b known to be zero)
+    return safety_filter(u, g, cc, 1.0, bb)  # the rollout's default working set
+
+
+def bench_filter(k: int, batch: int, repeats: int, programs: dict | None = None) -> dict:
     """Filter solves per second for K constraint rows (b = 0 and b > 0) at one batch size on
     :func:`filter_instances`; for K > PAD_BASE also on :func:`padded_instances` and their
     PAD_BASE-row originals, timed interleaved with them (``padded_*``, ``base_*``), and the
     cost ratio of the two (``padded_*_cost_ratio``: 1 is flat in K). ``*_mean_rounds``: the
-    working-set rounds per instance of each set."""
+    working-set rounds per instance of each set. ``programs`` (a dict, shared across calls)
+    keeps each shape's compiled filter, so each is compiled once (``*_compile_s`` of the row
+    that compiled it)."""
     out = {"K": k, "batch": batch}
-
-    def solve(u, g, cc, bb=None):  # b = None: the exact half-plane QP (b known to be zero)
-        return safety_filter(u, g, cc, 1.0, bb)  # the rollout's default working set
-
+    programs = {} if programs is None else programs
     sets = {"": filter_instances(k, batch)}
     if k > PAD_BASE:
         sets.update(base_=filter_instances(PAD_BASE, batch), padded_=padded_instances(k, batch))
@@ -167,11 +176,13 @@ def bench_filter(k: int, batch: int, repeats: int) -> dict:
         calls = {}
         for prefix, inst in sets.items():
             args = shard_runs(tuple(jnp.asarray(x) for x in inst[:n_args]))
-            fn = jax.jit(per_device(jax.vmap(solve), batch, (True,) * n_args))
-            t0 = time.perf_counter()
-            compiled = fn.lower(*args).compile()
-            out[f"{prefix}{name}_compile_s"] = time.perf_counter() - t0
-            calls[prefix] = functools.partial(compiled, *args)
+            shape = tuple((x.shape, x.dtype) for x in args)
+            if shape not in programs:
+                fn = jax.jit(per_device(jax.vmap(_solve), batch, (True,) * n_args))
+                t0 = time.perf_counter()
+                programs[shape] = fn.lower(*args).compile()
+                out[f"{prefix}{name}_compile_s"] = time.perf_counter() - t0
+            calls[prefix] = functools.partial(programs[shape], *args)
             out[f"{prefix}{name}_mean_rounds"] = float(jnp.mean(calls[prefix]().rounds))
         seconds = _timed_together(calls, repeats=repeats)
         for prefix, t in seconds.items():
@@ -194,8 +205,7 @@ def bench_cbfpy(batch: int, repeats: int, k: int = 2) -> dict | None:
     except ImportError:
         return None
     rng = np.random.default_rng(0)
-    th = rng.uniform(0, 2 * np.pi, k)
-    G = np.stack([np.cos(th), np.sin(th)], -1)
+    G = _unit_rows(rng, (k,))
     offset = rng.uniform(0.0, 1.0, k)
     # (both batches split over the devices as the rollout's, each solver one program per device)
     z, u_nom = shard_runs((rng.uniform(-1.5, 1.5, (batch, 2)), rng.uniform(-1, 1, (batch, 2))))
@@ -307,26 +317,26 @@ def main(argv=None) -> None:
                   flush=True)
     print(f"{'dynamics':<19}{'world':<10}{'robot':<6}{'batch':>7}{'compile s':>11}{'run s':>9}"
           f"{'M steps/s':>11}{'peak MiB':>10}")
-    programs = [] if a.profile else None
     for dyn, world, robot in itertools.product(a.dynamics.split(","), a.worlds.split(","),
                                                a.robots.split(",")):
         for batch in (int(b) for b in a.batches.split(",")):
             jax.clear_caches()  # each row's compile cold (rows may share a program)
-            r = bench_rollout(world, robot, batch, a.steps, a.repeats, dyn, programs)
+            r = bench_rollout(world, robot, batch, a.steps, a.repeats, dyn)
             rows.append(r)
             print(f"{dyn:<19}{world:<10}{robot:<6}{batch:>7}{r['compile_s']:>11.2f}"
                   f"{r['run_s']:>9.3f}{r['robot_steps_per_s'] / 1e6:>11.3f}"
                   f"{r['peak_rss_mib']:>10.0f}", flush=True)
     if a.profile:
         print("\nprofiles (one call each; shares of the kernel time summed over the devices):")
-        profile_rows(programs)
+        profile_rows(rows)
     if a.filter_k:
         print(f"\nfilter alone, batch {a.filter_batch}, working set 4, split over "
               f"{jax.device_count()} device(s) as the rollout's batch:")
         print(f"{'K':>4}{'b=0 M solves/s':>16}{'b>0 M solves/s':>16}"
               f"   K = {PAD_BASE} padded to K, cost / K = {PAD_BASE}'s: b=0, b>0")
+        filters = {}  # (each shape's filter compiled once)
         for k in (int(x) for x in a.filter_k.split(",")):
-            f = bench_filter(k, a.filter_batch, a.repeats)
+            f = bench_filter(k, a.filter_batch, a.repeats, filters)
             frows.append(f)
             padded = "".join(f"{f[f'padded_{n}_cost_ratio']:>9.2f}"
                              for n in ("b0", "b_pos") if f"padded_{n}_cost_ratio" in f)

@@ -85,6 +85,9 @@ WORKING_SET = 4
 MAX_ROUNDS = 16
 """Working-set rounds per phase (QP, then min-max violation) before the loop gives up; never
 reached on the test and study instances (a result that did is flagged ``converged = False``)."""
+QP_KEEP = 2
+"""Rows of a QP working set that stay in the next one (its tightest at the round's solution): at
+most two pieces are active at a 2-D optimum."""
 MINMAX_ROWS = 4
 """Fewest rows in a min-max working set (else the QP's ``k``): at most three pieces are active
 at the min-max point, and a fourth row makes room for an incoming one. (k + 1 rows, as
@@ -581,10 +584,11 @@ def _swap_key(hot, badness, violated, n_keep):
     slot = np.arange(k)
     ahead = (bad_w[None, :] > bad_w[:, None]) | ((bad_w[None, :] == bad_w[:, None])
                                                   & (slot[None, :] < slot[:, None]))
-    slot_key = jnp.where(jnp.sum(ahead, 1) < n_keep, jnp.asarray(4.0, badness.dtype), 1.0)
+    slot_key = jnp.where(jnp.sum(ahead, 1) < n_keep, 4.0, 1.0)
     pos = jnp.maximum(badness, 0.0)
     key = jnp.where(violated, 2.0 + pos / (1.0 + pos), 0.0)
-    return jnp.maximum(key, jnp.max(jnp.where(hot, slot_key[:, None], 0.0), 0))
+    return jnp.maximum(key, jnp.max(jnp.where(hot, slot_key[:, None], 0.0), 0)).astype(
+        badness.dtype)
 
 
 def _rounds(solve, first, args, init, max_rounds, k):
@@ -622,8 +626,9 @@ def _qp_phase(rows, faces, u_nom, box, k, box_ok, rtol, projection_steps, max_ro
         optimal = ~jnp.any(violated)
         hot = _one_hot(W, rows.c.shape[0])
         done = optimal | jnp.any(violated & jnp.any(hot, 0))
-        return _Round(W, group, index, mu_k, u, s.worst, _swap_key(hot, -slack, violated, 2),
-                      done, optimal, s.rounds + 1, s.anchor)
+        return _Round(W, group, index, mu_k, u, s.worst,
+                      _swap_key(hot, -slack, violated, QP_KEEP), done, optimal, s.rounds + 1,
+                      s.anchor)
 
     def first(a, s):  # s.u is clip(u_nom)
         return -_norm_slack(a[0], s.u, rtol)[0]

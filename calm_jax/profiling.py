@@ -9,7 +9,7 @@ reported as ``other`` (the rollout's loops and early exit, the random draws, cop
 
 Times are summed over every device's thread, so shares, not seconds, compare across runs. The
 profiler's own cost per kernel inflates the share of thousands of tiny kernels (the rolled
-threefry loop's copies: 6.5 % of Gap R2 in the profile, nothing gained by unrolling it).
+threefry loop's copies, for one: unrolling it gained nothing).
 """
 
 from __future__ import annotations

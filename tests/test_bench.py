@@ -31,7 +31,13 @@ def test_bench_writes_json(tmp_path, capsys, monkeypatch):
     assert f["K"] == bench.PAD_BASE + 1
     for name in ("b0", "b_pos"):  # K rows, and PAD_BASE rows alone and padded to K
         assert all(f[f"{p}{name}_solves_per_s"] > 0 for p in ("", "base_", "padded_"))
-        assert f[f"padded_{name}_cost_ratio"] > 0 and f[f"padded_{name}_mean_rounds"] >= 0
+        assert f[f"padded_{name}_cost_ratio"] == pytest.approx(
+            f[f"base_{name}_solves_per_s"] / f[f"padded_{name}_solves_per_s"])
+        # (the padded rows are inactive: the same problems, about the same rounds)
+        assert abs(f[f"padded_{name}_mean_rounds"] - f[f"base_{name}_mean_rounds"]) <= 0.25
+        # one compile per shape: the padded set is the K-row set's program
+        assert f"{name}_compile_s" in f and f"base_{name}_compile_s" in f
+        assert f"padded_{name}_compile_s" not in f
     assert data["backend"] and data["jax"] and data["compare"] == []
     printed = capsys.readouterr().out
     assert "M steps/s" in printed and "parts: " in printed
