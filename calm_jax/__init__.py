@@ -12,14 +12,14 @@ Public API (see README; imported lazily, so ``import calm_jax`` does not start J
 import importlib
 
 _EXPORTS = {
-    "Config": "calm_jax.config", "ConfigError": "calm_jax.config",
-    "validate": "calm_jax.validate",
-    "FilterResult": "calm_jax.filter", "safety_filter": "calm_jax.filter",
-    "RunParams": "calm_jax.params", "Static": "calm_jax.params",
-    "batch_rollout": "calm_jax.rollout", "rollout": "calm_jax.rollout",
-    "run_configs": "calm_jax.sweep",
-    "World": "calm_jax.world", "cluttered_world": "calm_jax.world",
-    "gap_world": "calm_jax.world", "make_world": "calm_jax.world",
+    "Config": "calm_jax.config.schema", "ConfigError": "calm_jax.config.schema",
+    "validate": "calm_jax.config.validate",
+    "FilterResult": "calm_jax.model.filter.qp", "safety_filter": "calm_jax.model.filter.qp",
+    "RunParams": "calm_jax.sim.params", "Static": "calm_jax.sim.params",
+    "batch_rollout": "calm_jax.sim.rollout", "rollout": "calm_jax.sim.rollout",
+    "run_configs": "calm_jax.run.engine",
+    "World": "calm_jax.worlds.world", "cluttered_world": "calm_jax.worlds.world",
+    "gap_world": "calm_jax.worlds.world", "make_world": "calm_jax.worlds.world",
     "Dynamics": "calm_jax.dynamics", "SingleIntegrator": "calm_jax.dynamics",
     "Unicycle": "calm_jax.dynamics", "DoubleIntegrator": "calm_jax.dynamics",
 }

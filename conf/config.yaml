@@ -1,5 +1,5 @@
 # calm-jax: one run of the CALM-CBF simulator (DESIGN §5). Groups: world, robot, dynamics,
-# perception, supervisor, sim, experiment. Schema: calm_jax.config.Config (typos and wrong types fail here).
+# perception, supervisor, sim, experiment. Schema: calm_jax.config.schema.Config (typos and wrong types fail here).
 defaults:
   - calm_schema
   - world: gap

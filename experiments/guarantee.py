@@ -2,7 +2,7 @@
 
     python experiments/guarantee.py --out results/guarantee [--worlds 175] [--horizon 40]
 
-Three studies (each robots x random worlds x noise seeds, via calm_jax.study):
+Three studies (each robots x random worlds x noise seeds, via calm_jax.run.study):
   1. truncated noise (||x - x_hat|| <= 3 sigma(x), so P1 holds) and beta = 100 at every level:
      the MR-CBF guarantee applies, collisions must be 0;
   2. truncated noise, the default supervisor levels (beta down to 40): R2's violation rate;
@@ -15,9 +15,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from calm_jax import config as C
-from calm_jax.results import check_output_dir, write_atomic, write_json
-from calm_jax.study import run_study
+from calm_jax.config import schema
+from calm_jax.io.files import check_output_dir, write_atomic, write_json
+from calm_jax.run.study import run_study
 
 CASES = (
     ("truncated, beta = 100", {"perception.noise_trunc": 3.0,
@@ -37,10 +37,10 @@ def main(argv=None) -> None:
     a = ap.parse_args(argv)
     rows, out = [], check_output_dir(a.out, "guarantee.py")
     for name, changes, robots, frac in CASES:
-        cfg = C.replace(C.Config(), **{**changes, "sim.horizon": a.horizon,
+        cfg = schema.replace(schema.Config(), **{**changes, "sim.horizon": a.horizon,
                                        "world.n_pairs": 16})
         n_worlds = max(1, round(a.worlds * frac))
-        sc = dataclasses.replace(C.StudyConf(), robots=robots,
+        sc = dataclasses.replace(schema.StudyConf(), robots=robots,
                                  seeds_per_world=a.seeds_per_world,
                                  n=n_worlds * a.seeds_per_world * len(robots))
         res = run_study(cfg, sc)

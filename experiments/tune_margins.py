@@ -3,7 +3,7 @@
     python experiments/tune_margins.py                      # defaults in conf/tune.yaml
     python experiments/tune_margins.py tune.steps=60 run.robot.name=r1
 
-Minimises mean soft_time + w * mean soft_violation (calm_jax.diff) over training seeds, then
+Minimises mean soft_time + w * mean soft_violation (calm_jax.sim.diff) over training seeds, then
 evaluates the defaults and the tuned parameters on held-out seeds with the exact metrics.
 Writes loss.csv, loss.png, before_after.{md,csv,png} and tune.json (atomically) to tune.out or
 the Hydra run folder.
@@ -27,11 +27,13 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
-from calm_jax import config as C
-from calm_jax import diff, plots, runtime, sweep
-from calm_jax.results import write_atomic, write_json
-from calm_jax.sharding import stack_params
-from calm_jax.validate import validate
+from calm_jax.config import schema
+from calm_jax.config.validate import validate
+from calm_jax.core.sharding import stack_params
+from calm_jax.io import plots
+from calm_jax.io.files import write_atomic, write_json
+from calm_jax.run import engine, runtime
+from calm_jax.sim import diff
 
 
 @dataclass
@@ -47,24 +49,25 @@ class TuneConf:
 
 @dataclass
 class TuneApp:
-    run: C.Config = field(default_factory=C.Config)
+    run: schema.Config = field(default_factory=schema.Config)
     tune: TuneConf = field(default_factory=TuneConf)
 
 
 ConfigStore.instance().store(name="tune_schema", node=TuneApp)
-C.register_configs()
+schema.register_configs()
 
 
-def tuned_config(cfg: C.Config, p) -> C.Config:
+def tuned_config(cfg: schema.Config, p) -> schema.Config:
     """The run config carrying the (unbatched) parameters p."""
-    return C.replace(cfg, **{"robot.gamma": float(p.gamma), "robot.eps_scale": float(p.eps_scale),
+    return schema.replace(cfg, **{"robot.gamma": float(p.gamma),
+                                  "robot.eps_scale": float(p.eps_scale),
                              "robot.gain": float(p.gain),
                              "supervisor.v_maxs": [float(v) for v in p.supervisor.v_maxs]})
 
 
-def evaluate(cfg: C.Config, seed0: int, n: int) -> dict:
+def evaluate(cfg: schema.Config, seed0: int, n: int) -> dict:
     """Exact metrics on seeds seed0 .. seed0 + n - 1 (one batched job with a seed axis)."""
-    res = sweep.run_configs([C.replace(cfg, seed=seed0, seeds=n)])[0]
+    res = engine.run_configs([schema.replace(cfg, seed=seed0, seeds=n)])[0]
     if res.error:
         raise res.error
     rows = res.metrics["seeds"]
@@ -76,13 +79,13 @@ def evaluate(cfg: C.Config, seed0: int, n: int) -> dict:
             "min_true_h": min(r["min_true_h"] for r in rows), "n": n}
 
 
-@hydra.main(version_base="1.3", config_path=C.CONF_DIR, config_name="tune")
+@hydra.main(version_base="1.3", config_path=schema.CONF_DIR, config_name="tune")
 def main(app) -> None:
     tc: TuneConf = OmegaConf.to_object(app.tune)
-    cfg = validate(C.to_config(app.run))
+    cfg = validate(schema.to_config(app.run))
     out = Path(tc.out or HydraConfig.get().runtime.output_dir)
     say = runtime.default_progress
-    g = sweep.seed_group(cfg, tc.train_seeds)
+    g = engine.seed_group(cfg, tc.train_seeds)
     params = stack_params(g.params)
     p0 = jax.tree.map(lambda a: a[0], params)
     theta = diff.init_theta(p0, g.static.dt)

@@ -33,7 +33,7 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 def _keep_the_sessions_process_state(monkeypatch):
     """A test that runs a command-line tool in-process (reproduce.main, bench.main, ...) leaves
     this process as it was: no persistent cache switched on mid-session, XLA_FLAGS restored."""
-    from calm_jax import runtime
+    from calm_jax.run import runtime
 
     monkeypatch.setattr(runtime, "setup_process", lambda: None)
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
@@ -41,14 +41,14 @@ def _keep_the_sessions_process_state(monkeypatch):
 
 @pytest.fixture(scope="session")
 def gap():
-    from calm_jax.world import gap_world
+    from calm_jax.worlds.world import gap_world
 
     return gap_world()
 
 
 @pytest.fixture(scope="session")
 def gap_tables(gap):
-    from calm_jax.lipschitz import build_tables
+    from calm_jax.model.lipschitz import build_tables
 
     return build_tables(jax.random.key(0), gap, cell=0.5, n_pairs=32, n_global_pairs=4000)
 
@@ -87,17 +87,17 @@ def run_app(monkeypatch):
 
     from hydra.core.singleton import Singleton
 
-    from calm_jax import cli
-    from calm_jax import config as C
+    from calm_jax.cli import app
+    from calm_jax.config import schema
 
     state = copy.deepcopy(Singleton.get_state())
     saved = {lg: (lg.handlers[:], lg.level, lg.propagate, lg.disabled) for lg in _loggers()}
 
     def run(*overrides: str) -> int:
         monkeypatch.setattr(sys, "argv", ["calm-jax", *overrides])
-        C.register_configs()
+        schema.register_configs()
         try:
-            cli._app()
+            app._app()
         except SystemExit as e:
             return int(e.code or 0)
         return 0

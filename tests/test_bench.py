@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from calm_jax import bench, profiling
-from calm_jax.filter import safety_filter
+from calm_jax.model.filter.qp import safety_filter
+from calm_jax.run import bench, profiling
 
 
 def test_bench_writes_json(tmp_path, capsys, monkeypatch):

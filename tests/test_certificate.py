@@ -4,9 +4,9 @@
 import numpy as np
 import pytest
 
-from calm_jax import certificate as cert
-from calm_jax import config as C
-from calm_jax import job_metrics, sweep
+from calm_jax.config import schema
+from calm_jax.model import certificate as cert
+from calm_jax.run import engine, report
 
 
 def test_bits_round_trip_and_every_precondition_is_named():
@@ -38,8 +38,8 @@ CASES = {
 def runs():
     base = {"sim.horizon": 2.0, "world.start": [2.6, 0.3], "world.n_pairs": 16,
             "robot.name": "r1"}
-    cfgs = [C.replace(C.Config(), **(base | ch)) for ch, _ in CASES.values()]
-    return dict(zip(CASES, (r.metrics for r in sweep.run_configs(cfgs)), strict=True))
+    cfgs = [schema.replace(schema.Config(), **(base | ch)) for ch, _ in CASES.values()]
+    return dict(zip(CASES, (r.metrics for r in engine.run_configs(cfgs)), strict=True))
 
 
 @pytest.mark.parametrize("case", list(CASES))
@@ -57,9 +57,9 @@ def test_each_precondition_voids_exactly_its_runs(runs, case):
 
 
 def test_seed_summary_gives_the_certified_rate_a_wilson_interval():
-    rows = [{k: 0.0 for k in job_metrics.METRIC_KEYS + ("final_progress", "mean_margin")}
+    rows = [{k: 0.0 for k in report.METRIC_KEYS + ("final_progress", "mean_margin")}
             | {"certified": c, "reached_goal": True, "collided": False} for c in (1, 1, 1, 0)]
-    s = job_metrics.seed_summary(rows)
+    s = report.seed_summary(rows)
     assert s["certified"]["mean"] == 0.75 and s["certified"]["n"] == 4
     lo, hi = s["certified"]["ci95"]
     assert 0.0 < lo < 0.75 < hi < 1.0

@@ -6,9 +6,9 @@ import sys
 
 import pytest
 
-from calm_jax import config as C
-from calm_jax import sweep
-from calm_jax.validate import validate
+from calm_jax.config import schema
+from calm_jax.config.validate import validate
+from calm_jax.run import engine
 
 
 @pytest.mark.parametrize("changes, field", [
@@ -33,19 +33,19 @@ from calm_jax.validate import validate
     ({"world.goal": [40.0, 0.0]}, "world.goal"),  # outside the workspace
 ])
 def test_bad_values_name_the_field_and_value(changes, field):
-    cfg = C.replace(C.Config(), **changes)
-    with pytest.raises(C.ConfigError) as e:
+    cfg = schema.replace(schema.Config(), **changes)
+    with pytest.raises(schema.ConfigError) as e:
         validate(cfg)
     assert any(p.startswith(field) for p in e.value.problems), e.value.problems
 
 
 def test_every_field_declares_its_rule_beside_it():
-    """A job field's check is declared with the field (calm_jax.config.checked): a field added
+    """A job field's check is declared with the field (schema.checked): a field added
     without one fails here; a "cross" field names the fields it is checked with."""
-    from calm_jax.validate import CHECKS, RULES
+    from calm_jax.config.validate import CHECKS, RULES
 
     for sec in ("world", "robot", "dynamics", "perception", "supervisor", "sim"):
-        for f in dataclasses.fields(getattr(C.Config(), sec)):
+        for f in dataclasses.fields(getattr(schema.Config(), sec)):
             assert f"{sec}.{f.name}" in RULES, f"{sec}.{f.name}"
     assert {"seed", "seeds"} <= set(RULES) and not any(p.startswith("study") for p in RULES)
     for r in RULES.values():
@@ -56,14 +56,14 @@ def test_every_field_declares_its_rule_beside_it():
 
 
 def test_the_schema_imports_no_jax():
-    code = ("import sys, calm_jax.config; "
+    code = ("import sys, calm_jax.config.schema; "
             "assert not [m for m in sys.modules if m.split('.')[0] in ('jax', 'numpy') "
-            "or m in ('calm_jax.world', 'calm_jax.validate')], sorted(sys.modules)")
+            "or m in ('calm_jax.worlds.world', 'calm_jax.config.validate')], sorted(sys.modules)")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
 
 def test_start_inside_an_obstacle_is_reported_with_its_geometry():
-    from calm_jax.world import geometry_problems, make_world
+    from calm_jax.worlds.world import geometry_problems, make_world
 
     w = make_world([(0.0, 0.0)], [1.0], [(1.0, 1.0)], (-5, -5), (5, 5), (0.5, 0.0), (4, 4),
                    [(0.5, 0.0), (4, 4)])
@@ -73,11 +73,11 @@ def test_start_inside_an_obstacle_is_reported_with_its_geometry():
 
 
 def test_invalid_job_does_not_stop_the_others():
-    cfgs = [C.replace(C.Config(), **{"sim.horizon": 0.1}),
-            C.replace(C.Config(), **{"sim.horizon": 0.1, "perception.sigma_min": 0.5})]
-    ok, bad = sweep.run_configs(cfgs)
+    cfgs = [schema.replace(schema.Config(), **{"sim.horizon": 0.1}),
+            schema.replace(schema.Config(), **{"sim.horizon": 0.1, "perception.sigma_min": 0.5})]
+    ok, bad = engine.run_configs(cfgs)
     assert ok.error is None and ok.metrics["world"] == "gap"
-    assert isinstance(bad.error, C.ConfigError) and bad.metrics is None
+    assert isinstance(bad.error, schema.ConfigError) and bad.metrics is None
 
 
 @pytest.mark.parametrize("arg, field", [
@@ -95,19 +95,19 @@ def test_cli_exits_nonzero_with_a_one_line_error(run_app, capsys, tmp_path, arg,
 
 
 def test_gamma_dt_error_names_both_fields():
-    with pytest.raises(C.ConfigError) as e:
-        validate(C.replace(C.Config(), **{"robot.gamma": 20.0, "sim.dt": 0.1}))
+    with pytest.raises(schema.ConfigError) as e:
+        validate(schema.replace(schema.Config(), **{"robot.gamma": 20.0, "sim.dt": 0.1}))
     (msg,) = [p for p in e.value.problems if p.startswith("robot.gamma")]
     assert "sim.dt" in msg and "< 1" in msg
-    validate(C.replace(C.Config(), **{"robot.gamma": 49.0}))  # gamma dt = 0.98 is valid
+    validate(schema.replace(schema.Config(), **{"robot.gamma": 49.0}))  # gamma dt = 0.98 is valid
 
 
 @pytest.mark.parametrize("argv", [["--out", "/proc/nope"], ["--out", "/dev/null/x"]])
 def test_unwritable_output_folder_is_one_line_and_exit_2(argv, capsys):
-    from calm_jax import reproduce
+    from calm_jax.run import reproduction
 
     with pytest.raises(SystemExit) as e:
-        reproduce.main(argv)
+        reproduction.main(argv)
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("calm-jax-reproduce: cannot write")
@@ -115,7 +115,7 @@ def test_unwritable_output_folder_is_one_line_and_exit_2(argv, capsys):
 
 
 def test_bench_json_path_is_checked_before_any_work(capsys):
-    from calm_jax import bench
+    from calm_jax.run import bench
 
     with pytest.raises(SystemExit) as e:
         bench.main(["--json", "/proc/nope/bench.json", "--batches", "1"])

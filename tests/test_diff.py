@@ -7,9 +7,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from jax.flatten_util import ravel_pytree
 
-from calm_jax import config as C
-from calm_jax import diff, sweep
-from calm_jax.sharding import stack_params
+from calm_jax.config import schema
+from calm_jax.core.sharding import stack_params
+from calm_jax.run import engine
+from calm_jax.sim import diff
 
 
 @pytest.fixture(scope="module", params=[("r0", "single_integrator"), ("r1", "single_integrator"),
@@ -22,10 +23,10 @@ def problem(request):
     pushed back behind the route's start, where the loss is flat)."""
     robot, dynamics = request.param
     start = [1.6, 0.3] if dynamics == "double_integrator" else [2.6, 0.3]
-    cfg = C.replace(C.Config(), **{
+    cfg = schema.replace(schema.Config(), **{
         "robot.name": robot, "dynamics.name": dynamics, "sim.horizon": 0.6,
         "world.start": start, "robot.eps_scale": 1.2})
-    g = sweep.seed_group(cfg, 3)
+    g = engine.seed_group(cfg, 3)
     params = stack_params(g.params)
     theta = diff.init_theta(jax.tree.map(lambda a: a[0], params), g.static.dt)
     return g, params, theta

@@ -9,11 +9,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from calm_jax import config as C
-from calm_jax.barrier import circle_barrier, lie_derivatives, obstacle_barrier
-from calm_jax.constants import D_ROBOT
+from calm_jax.config import schema
+from calm_jax.config.validate import validate
+from calm_jax.core.constants import D_ROBOT
 from calm_jax.dynamics import DYNAMICS, DoubleIntegrator, Unicycle, make_dynamics, parameters
-from calm_jax.validate import validate
+from calm_jax.model.barrier import circle_barrier, lie_derivatives, obstacle_barrier
 
 ROBOTS = {"unicycle": Unicycle(), "double_integrator": DoubleIntegrator()}
 CENTER, RADIUS = np.array([0.3, -0.2]), 0.6
@@ -101,10 +101,10 @@ def test_lipschitz_sup_bounds_the_derivatives(name, p, extra):
 
 def test_every_dynamics_has_a_config_file_and_takes_its_schema_fields():
     for name in DYNAMICS:
-        dyn = make_dynamics(C.DynamicsConf(name=name))
+        dyn = make_dynamics(schema.DynamicsConf(name=name))
         assert isinstance(dyn, DYNAMICS[name])
         for f in parameters(name):
-            assert hasattr(C.DynamicsConf, f)
+            assert hasattr(schema.DynamicsConf, f)
     assert parameters("single_integrator") == ()
 
 
@@ -120,7 +120,7 @@ def test_every_dynamics_has_a_config_file_and_takes_its_schema_fields():
     ({"dynamics.name": "unicycle", "dynamics.lookahead": 5.0}, "world.start", "offset 5.0"),
 ])
 def test_bad_dynamics_configs_name_the_field(changes, field, needle):
-    with pytest.raises(C.ConfigError) as e:
-        validate(C.replace(C.Config(), **changes))
+    with pytest.raises(schema.ConfigError) as e:
+        validate(schema.replace(schema.Config(), **changes))
     assert any(p.startswith(f"{field} = ") and needle in p for p in e.value.problems), \
         e.value.problems

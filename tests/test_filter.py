@@ -16,7 +16,7 @@ import scipy.sparse as sp  # noqa: E402
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from calm_jax.filter import FilterResult, constraint_slack, safety_filter  # noqa: E402
+from calm_jax.model.filter.qp import FilterResult, constraint_slack, safety_filter  # noqa: E402
 
 K_MAX = 30  # every random instance is padded to this many rows (one compile for all K)
 N_INSTANCES = 2000
@@ -744,7 +744,7 @@ def test_ranked_top_rows_match_lax_top_k(n, data):
     index first), infinities and NaN (never preferred) included. (Left out, as they only
     reorder ties: subnormals, which XLA on CPU flushes to zero in comparisons, and -0.0, which
     lax.top_k's sort orders below +0.0 while a comparison finds them equal.)"""
-    from calm_jax.filter import _top
+    from calm_jax.model.filter.qp import _top
 
     pool = st.sampled_from([0.0, 1.0, -1.0, 0.5, math.inf, -math.inf, math.nan]) | st.floats(
         -1e6, 1e6, allow_nan=False, allow_subnormal=False)
@@ -758,7 +758,7 @@ def test_ranked_top_rows_match_lax_top_k(n, data):
 
 
 def test_top_rows_order_float32_keys_one_ulp_apart():
-    from calm_jax.filter import _top
+    from calm_jax.model.filter.qp import _top
 
     key = np.full(12, 1.0, np.float32)
     key[7] = np.nextafter(np.float32(1.0), np.float32(2.0))

@@ -20,18 +20,18 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from calm_jax import config as C
-from calm_jax import sweep
-from calm_jax.job_metrics import run_metrics
-from calm_jax.rollout import batch_rollout
-from calm_jax.sharding import stack_params
-from calm_jax.status import NONFINITE as STATUS_NONFINITE
-from calm_jax.validate import validate
-from calm_jax.world import geometry_problems, make_world
+from calm_jax.config import schema
+from calm_jax.config.validate import validate
+from calm_jax.core.sharding import stack_params
+from calm_jax.model.status import NONFINITE as STATUS_NONFINITE
+from calm_jax.run import engine
+from calm_jax.run.report import run_metrics
+from calm_jax.sim.rollout import batch_rollout
+from calm_jax.worlds.world import geometry_problems, make_world
 
 SECTIONS = ("world", "robot", "perception", "supervisor", "sim")
 FIELDS = {f"{sec}.{f.name}": str(f.type) for sec in SECTIONS
-          for f in dataclasses.fields(getattr(C.Config(), sec))}
+          for f in dataclasses.fields(getattr(schema.Config(), sec))}
 FIELDS |= {"seed": "int", "seeds": "int"}
 DERIVED = {"world.radii", "world.beacons"}  # geometry problems name the built world's fields
 VALUE_FROM_WORLD = {"world.start", "world.goal"}  # printed from the built (float32) world
@@ -93,10 +93,10 @@ def _certainly_invalid(field, value) -> bool:
 
 def check_validate(changes: dict) -> str:
     """validate(defaults with changes) returns or raises a clean ConfigError; -> outcome."""
-    cfg = C.replace(C.Config(), **changes)
+    cfg = schema.replace(schema.Config(), **changes)
     try:
         validate(cfg)
-    except C.ConfigError as e:
+    except schema.ConfigError as e:
         assert e.problems, "a ConfigError without problems"
         for q in e.problems:
             assert isinstance(q, str)
@@ -156,7 +156,7 @@ def test_fuzz_in_range_values(changes):
     outcome = check_validate(changes)
     event(outcome)
     if outcome == "ok":
-        cfg = C.replace(C.Config(), **changes)
+        cfg = schema.replace(schema.Config(), **changes)
         assert round(cfg.sim.horizon / cfg.sim.dt) <= 10**6
 
 
@@ -176,8 +176,8 @@ def test_fuzz_in_range_values(changes):
      "world.start"),  # inside a pile of overlapping disks
 ])
 def test_hostile_values_found_by_fuzzing(changes, field):
-    with pytest.raises(C.ConfigError) as e:
-        validate(C.replace(C.Config(), **changes))
+    with pytest.raises(schema.ConfigError) as e:
+        validate(schema.replace(schema.Config(), **changes))
     assert any(q.startswith(f"{field} = ") for q in e.value.problems), e.value.problems
 
 
@@ -275,7 +275,8 @@ def test_cli_bad_values_exit_2_with_one_line(run_app, capsys, tmp_path, arg, nee
 @pytest.fixture(scope="module")
 def batch():
     """Three runs of one job (seeds 0-2, 10 steps), their rollout and unpoisoned metrics."""
-    g = sweep.build_group(sweep.validated_jobs([C.replace(C.Config(), **{"sim.horizon": 0.2,
+    g = engine.build_group(engine.validated_jobs([schema.replace(schema.Config(), **{
+        "sim.horizon": 0.2,
                                                                           "seeds": 3})]))
     params = stack_params(g.params)
     fn = batch_rollout(g.static)

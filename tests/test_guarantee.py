@@ -12,16 +12,16 @@ import pytest
 from hypothesis import Phase, given, settings
 from hypothesis import strategies as st
 
-from calm_jax import config as C
-from calm_jax import sweep
-from calm_jax.study import run_study
-from calm_jax.validate import validate
+from calm_jax.config import schema
+from calm_jax.config.validate import validate
+from calm_jax.run import engine
+from calm_jax.run.study import run_study
 
 
 def _study(n_worlds, seeds, horizon):
-    cfg = C.replace(C.Config(), **{"perception.noise_trunc": 3.0, "sim.horizon": horizon,
+    cfg = schema.replace(schema.Config(), **{"perception.noise_trunc": 3.0, "sim.horizon": horizon,
                                    "supervisor.betas": [100.0] * 4, "world.n_pairs": 16})
-    sc = dataclasses.replace(C.StudyConf(), robots=["r0", "r1", "r2"], seeds_per_world=seeds,
+    sc = dataclasses.replace(schema.StudyConf(), robots=["r0", "r1", "r2"], seeds_per_world=seeds,
                              n=n_worlds * seeds * 3, chunk_worlds=min(n_worlds, 16))
     return run_study(cfg, sc, progress=lambda msg: None)
 
@@ -61,7 +61,7 @@ _HORIZON = 3.0
 def _anchor():
     """A job with the largest error-box half-width the strategy can draw: it fixes the
     static active-cell window of every example (so they share one compiled program)."""
-    return C.replace(C.Config(), **{
+    return schema.replace(schema.Config(), **{
         "perception.sigma_max": 0.2, "perception.sigma_min": 0.2, "robot.eps_scale": 1.5,
         "supervisor.v_maxs": [2.0] * 4, "sim.horizon": _HORIZON, "world.n_pairs": 16})
 
@@ -84,7 +84,7 @@ def _valid_config(draw):
         "supervisor.v_maxs": levels,
         "seed": draw(st.integers(0, 10**6)),
         "sim.horizon": _HORIZON, "world.n_pairs": 16}
-    return C.replace(C.Config(), **changes)
+    return schema.replace(schema.Config(), **changes)
 
 
 @settings(max_examples=3, deadline=None, derandomize=True,
@@ -96,10 +96,10 @@ def test_certified_runs_never_collide(drawn):
     robots), run as one batch: no certified run collides, and the test is not vacuous (some
     certified runs pass within 0.5 m of an obstacle)."""
     places = [(w, s) for w in _STARTS for s in _STARTS[w]]
-    cfgs = [_anchor()] + [validate(C.replace(c, **{"world.name": places[i % 12][0],
+    cfgs = [_anchor()] + [validate(schema.replace(c, **{"world.name": places[i % 12][0],
                                                       "world.start": places[i % 12][1]}))
                           for i, c in enumerate(drawn)]
-    results = sweep.run_configs(cfgs)
+    results = engine.run_configs(cfgs)
     rows = [r.metrics for r in results]
     assert all(r.error is None for r in results)
     certified = [m for m in rows if m["certified"]]

@@ -28,9 +28,9 @@ from hydra.test_utils.launcher_common_tests import (
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
-from calm_jax import config as C
-from calm_jax.job_metrics import METRIC_KEYS
-from calm_jax.validate import validate
+from calm_jax.config import schema
+from calm_jax.config.validate import validate
+from calm_jax.run.report import METRIC_KEYS
 
 REPO = Path(__file__).resolve().parent.parent
 CONF = str(REPO / "conf")
@@ -58,7 +58,7 @@ def _restore_hydra_singletons():
 
 
 def _compose(overrides=(), hydra_cfg=False):
-    C.register_configs()
+    schema.register_configs()
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         return compose("config", overrides=list(overrides), return_hydra_config=hydra_cfg)
 
@@ -75,7 +75,7 @@ def test_compose_default():
     assert cfg.hydra.sweeper._target_.endswith("BasicSweeper")
     assert _compose(["+experiment=e2"], hydra_cfg=True).hydra.sweeper._target_.endswith(
         "CalmSweeper")
-    validate(C.to_config(_compose()))
+    validate(schema.to_config(_compose()))
 
 
 @pytest.mark.parametrize(
@@ -153,8 +153,8 @@ def test_e2_design_has_32_jobs_and_one_invalid():
         c = _compose(["+experiment=e2", *job])
         assert c.robot.name == "r2" and c.seed == 0 and c.experiment == "e2"
         try:
-            validate(C.to_config(c))
-        except C.ConfigError as e:
+            validate(schema.to_config(c))
+        except schema.ConfigError as e:
             errors[job[0]] = str(e)
     # eta_rel = 0.05 is not < the default eta_up = 0.05; every other design point validates
     assert list(errors) == ["supervisor.eta_rel=0.05"]
@@ -242,7 +242,7 @@ def test_summary_row_of_failed_job_has_its_error(capsys):
 
     from hydra_plugins.calm_batched_launcher import summary
 
-    err = C.ConfigError(["perception.sigma_min = 0.5 > perception.sigma_max = 0.1"])
+    err = schema.ConfigError(["perception.sigma_min = 0.5 > perception.sigma_max = 0.1"])
     failed = JobReturn(overrides=["perception.sigma_min=0.5"], status=JobStatus.FAILED)
     failed.return_value = err
     assert summary.job_error(failed) is err
@@ -311,7 +311,8 @@ def test_plugins_discovered_after_install(tmp_path):
         "from hydra.plugins.sweeper import Sweeper\n"
         "p = Plugins.instance()\n"
         "print([c.__name__ for c in p.discover(Launcher) + p.discover(Sweeper)])\n"
-        "light = {'calm_jax', 'calm_jax.handoff', 'calm_jax.provenance', 'calm_jax.results'}\n"
+        "light = {'calm_jax', 'calm_jax.run', 'calm_jax.run.handoff', 'calm_jax.run.provenance',\n"
+        "         'calm_jax.io', 'calm_jax.io.files'}\n"
         "top = {m: m.split('.')[0] for m in sys.modules}\n"
         "print('heavy:', sorted(m for m, t in top.items() if t in ('jax', 'jaxlib')\n"
         "                       or (t == 'calm_jax' and m not in light)))\n"

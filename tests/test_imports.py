@@ -71,14 +71,14 @@ def test_find_cycle_finds_a_planted_cycle():
 
 def test_calm_jax_has_no_import_cycles():
     graph = import_graph()
-    assert "calm_jax.rollout" in graph and "calm_jax.step" in graph["calm_jax.rollout"]
+    assert "calm_jax.sim.rollout" in graph and "calm_jax.sim.step" in graph["calm_jax.sim.rollout"]
     assert find_cycle(graph) is None, " -> ".join(find_cycle(graph))
 
 
 def test_package_and_plugin_scan_do_not_import_jax():
     """``import calm_jax`` (lazy exports) and the launcher's modules, which Hydra's plugin scan
     imports for every app, start without JAX."""
-    code = ("import sys, calm_jax, calm_jax.results, calm_jax.handoff, "
+    code = ("import sys, calm_jax, calm_jax.io.files, calm_jax.run.handoff, "
             "hydra_plugins.calm_batched_launcher.batched_launcher; "
             "assert 'jax' not in sys.modules, sorted(m for m in sys.modules if 'jax' in m); "
             "assert callable(calm_jax.safety_filter)")

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from calm_jax import lanes
+from calm_jax.core import lanes
 
 
 def _collatz(args, s):

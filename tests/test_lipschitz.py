@@ -6,10 +6,10 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from calm_jax.barrier import circle_barrier, lie_derivatives
+from calm_jax.core.tree import stack
 from calm_jax.dynamics import SINGLE_INTEGRATOR
-from calm_jax.lipschitz import active_window, envelope, window_size
-from calm_jax.tree import stack
+from calm_jax.model.barrier import circle_barrier, lie_derivatives
+from calm_jax.model.lipschitz import active_window, envelope, window_size
 
 
 def test_global_constants_match_the_analytic_values(gap, gap_tables):
@@ -122,7 +122,7 @@ def test_envelope_is_the_linear_percentile_over_the_active_cells(gap_tables, x, 
 @settings(max_examples=30, deadline=None)
 @given(st.integers(1, 40), st.integers(0, 2**31 - 1), st.booleans())
 def test_sort_rows_is_a_sort(n, seed, ties):
-    from calm_jax.lipschitz import _sort_rows
+    from calm_jax.model.lipschitz import _sort_rows
 
     rng = np.random.default_rng(seed)
     x = rng.integers(0, 4, (3, 5, n)).astype(float) if ties else rng.normal(size=(3, 5, n))

@@ -8,7 +8,7 @@ import os
 
 import pytest
 
-from calm_jax.results import METRICS_FILE, write_atomic
+from calm_jax.io.files import METRICS_FILE, write_atomic
 from hydra_plugins.calm_batched_launcher import markers
 
 KEY = '{"seed": 0, "world": {"name": "gap"}}'
@@ -17,7 +17,7 @@ METRICS = {"world": "gap", "robot": "r0", "seed": 0, "min_true_h": 0.25, "certif
 
 
 def _job(d, records: bool = False) -> dict:
-    """A completed job's files in d (what calm_jax.cli.run_job writes); -> its metrics."""
+    """A completed job's files in d (what calm_jax.cli.app.run_job writes); -> its metrics."""
     write_atomic(d / METRICS_FILE, (json.dumps(METRICS, indent=2) + "\n").encode())
     if records:
         write_atomic(d / markers.RECORDS_FILE, b"PK\x03\x04 not really an npz")
@@ -52,7 +52,7 @@ def test_marker_vouches_for_records(tmp_path):
 
 
 def test_no_marker_without_metrics(tmp_path):
-    """A task function that wrote no metrics.json (not calm_jax.cli's): nothing to resume."""
+    """A task function that wrote no metrics.json (not calm_jax.cli.app's): nothing to resume."""
     assert markers.mark_complete(tmp_path, KEY, job=0, overrides="", code=CODE) is None
     assert not (tmp_path / markers.MARKER_FILE).exists()
 
@@ -131,7 +131,7 @@ def test_missing_folder_is_not_complete(tmp_path):
 def test_unmark_drops_marker_and_temp_files(tmp_path):
     m = _job(tmp_path, records=True)
     markers.mark_complete(tmp_path, KEY, job=0, overrides="", code=CODE)
-    # what calm_jax.results.write_atomic leaves behind when killed mid-write
+    # what calm_jax.io.files.write_atomic leaves behind when killed mid-write
     tmps = [tmp_path / f".{name}.k1ll3d.tmp" for name in (*markers.OUTPUT_FILES,
                                                          markers.MARKER_FILE)]
     for t in tmps:

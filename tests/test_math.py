@@ -1,4 +1,4 @@
-"""calm_jax._math: fused_min equals jnp.min and first_argmin jnp.argmin (NaN, infinities and
+"""calm_jax.core.math: fused_min equals jnp.min and first_argmin jnp.argmin (NaN, infinities and
 signed zeros included), and ordered_bits orders as the floats do."""
 
 import jax.numpy as jnp
@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from calm_jax._math import first_argmin, fused_min, ordered_bits
+from calm_jax.core.math import first_argmin, fused_min, ordered_bits
 
 # (no subnormals: XLA's CPU float min/max flushes them to zero, the integer reduction keeps them;
 # the extremes are float32's own, exact in both dtypes, as hypothesis requires of its elements)

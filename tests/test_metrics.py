@@ -4,9 +4,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from calm_jax.constants import D_ROBOT
-from calm_jax.metrics import effective_clearance, min_opening
-from calm_jax.world import GAP_WIDTHS
+from calm_jax.core.constants import D_ROBOT
+from calm_jax.model.clearance import effective_clearance, min_opening
+from calm_jax.worlds.world import GAP_WIDTHS
 
 
 @pytest.mark.parametrize("w", GAP_WIDTHS)

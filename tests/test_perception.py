@@ -6,8 +6,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from calm_jax.perception import Perception, eps_hat, estimate, noise_sigma, sigma_star
-from calm_jax.world import gap_world, make_world
+from calm_jax.model.perception import Perception, eps_hat, estimate, noise_sigma, sigma_star
+from calm_jax.worlds.world import gap_world, make_world
 
 
 def _perc(smin=0.02, smax=0.1, s_max=6.0, trunc=np.inf):

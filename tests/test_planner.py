@@ -8,11 +8,17 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from calm_jax import config as C
-from calm_jax.planner import N_ROUTE, PLAN_CLEARANCE, plan_route, plan_world, segment_clearance
-from calm_jax.polyline import point_polyline_distance
-from calm_jax.validate import validate
-from calm_jax.world import (
+from calm_jax.config import schema
+from calm_jax.config.validate import validate
+from calm_jax.worlds.planner import (
+    N_ROUTE,
+    PLAN_CLEARANCE,
+    plan_route,
+    plan_world,
+    segment_clearance,
+)
+from calm_jax.worlds.polyline import point_polyline_distance
+from calm_jax.worlds.world import (
     CLUTTERED_OPENINGS,
     D_ROBOT,
     GAP_WIDTHS,
@@ -178,7 +184,8 @@ def test_random_worlds_are_seeded_and_share_shapes():
 
 def test_random_world_is_a_registered_world_name():
     assert "random" in WORLD_BUILDERS
-    cfg = validate(C.replace(C.Config(), **{"world.name": "random", "world.table_seed": 3}))
+    cfg = validate(schema.replace(schema.Config(),
+                                  **{"world.name": "random", "world.table_seed": 3}))
     assert cfg.world.name == "random"
 
 

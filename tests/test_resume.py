@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 from conftest import REFERENCE_SWEEP
 
-from calm_jax.job_metrics import METRIC_KEYS
+from calm_jax.run.report import METRIC_KEYS
 
 CLI = shutil.which("calm-jax") or str(Path(sys.executable).parent / "calm-jax")
 ARGS = REFERENCE_SWEEP

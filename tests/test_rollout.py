@@ -6,17 +6,17 @@ import math
 import numpy as np
 import pytest
 
-from calm_jax import config as C
-from calm_jax import sweep
-from calm_jax.job_metrics import METRIC_KEYS
-from calm_jax.rollout import TRACES
-from calm_jax.sharding import stack_params
+from calm_jax.config import schema
+from calm_jax.core.sharding import stack_params
+from calm_jax.run import engine
+from calm_jax.run.report import METRIC_KEYS
+from calm_jax.sim.rollout import TRACES
 
 SHORT = {"sim.horizon": 0.4, "sim.record": True}
 
 
 def _cfg(**changes):
-    return C.replace(C.Config(), **changes)
+    return schema.replace(schema.Config(), **changes)
 
 
 def _check_finite_metrics(m):
@@ -30,7 +30,7 @@ def _check_finite_metrics(m):
 def scenarios():
     cfgs = [_cfg(**SHORT, **{"world.name": w, "robot.name": r})
             for w in ("gap", "cluttered") for r in ("r0", "r1", "r2")]
-    return cfgs, sweep.run_configs(cfgs)
+    return cfgs, engine.run_configs(cfgs)
 
 
 def test_every_scenario_runs_with_finite_values(scenarios):
@@ -53,21 +53,21 @@ def test_one_compilation_for_equal_shapes(scenarios):
                              "perception.sigma_max": 0.15, "robot.gamma": 2.0,
                              "supervisor.T": 50})
             for w in ("gap", "cluttered") for r in ("r2", "r0", "r1")]
-    res = sweep.run_configs(cfgs)
+    res = engine.run_configs(cfgs)
     assert all(r.error is None for r in res)
     assert TRACES["batch_rollout"] == before
 
 
 def test_metrics_are_bit_identical_alone_and_in_a_batch_of_64():
     base = {"sim.horizon": 2.0}
-    alone = sweep.run_configs([_cfg(**base, seed=5, **{"robot.name": "r2"})])[0].metrics
+    alone = engine.run_configs([_cfg(**base, seed=5, **{"robot.name": "r2"})])[0].metrics
     batch = [_cfg(**base, seed=s, **{"robot.name": ("r0", "r1", "r2")[s % 3]})
              for s in range(64)]
     batch[37] = _cfg(**base, seed=5, **{"robot.name": "r2"})
-    inside = sweep.run_configs(batch)[37].metrics
+    inside = engine.run_configs(batch)[37].metrics
     assert alone == inside
     # the same run as one row of a vectorised seed axis (seeds 3..6) of another job
-    job = sweep.run_configs([_cfg(**base, seed=3, seeds=4, **{"robot.name": "r2"})])[0]
+    job = engine.run_configs([_cfg(**base, seed=3, seeds=4, **{"robot.name": "r2"})])[0]
     row = job.metrics["seeds"][2]
     assert row == {k: alone[k] for k in row}
 
@@ -76,7 +76,7 @@ def test_metrics_are_bit_identical_alone_and_in_a_batch_of_64():
 def gap_e1():
     cfgs = [_cfg(**{"robot.name": r, "seed": s}) for r in ("r0", "r1", "r2") for s in range(3)]
     before = TRACES["batch_rollout"]
-    res = sweep.run_configs(cfgs)
+    res = engine.run_configs(cfgs)
     return {(c.robot.name, c.seed): r.metrics for c, r in zip(cfgs, res, strict=True)}, \
         TRACES["batch_rollout"] - before
 
@@ -102,11 +102,11 @@ def test_early_exit_and_tiling_match_the_full_horizon_scan():
     does running the batch tile by tile (here 2 tiles of 2 runs, each with its own exit)."""
     import dataclasses
 
-    from calm_jax.rollout import batch_rollout
+    from calm_jax.sim.rollout import batch_rollout
 
     cfgs = [_cfg(**{"robot.name": r, "seed": s, "sim.horizon": 24.0,
                     "world.start": [17.0, 0.0]}) for r in ("r0", "r2") for s in (0, 1)]
-    g = sweep.build_group(sweep.validated_jobs(cfgs))
+    g = engine.build_group(engine.validated_jobs(cfgs))
     params = stack_params(g.params)
     fast, _ = batch_rollout(g.static)(g.worlds, g.tables, params)
     full, _ = batch_rollout(dataclasses.replace(g.static, early_exit=False))(
@@ -124,7 +124,7 @@ def test_early_exit_and_tiling_match_the_full_horizon_scan():
 
 
 def test_frame_steps_decimate_to_the_alive_steps():
-    from calm_jax.animate import MAX_FRAMES, frame_steps
+    from calm_jax.io.animate import MAX_FRAMES, frame_steps
 
     alive = np.arange(3000) < 2345
     steps = frame_steps(alive)

@@ -13,10 +13,12 @@ import pytest
 SCRIPT = """
 import json, jax, numpy as np
 jax.config.update("jax_enable_x64", True)
-from calm_jax import config as C, sharding, sweep
-cfgs = [C.replace(C.Config(), **{"robot.name": r, "seed": s, "sim.horizon": 0.4})
+from calm_jax.config import schema
+from calm_jax.core import sharding
+from calm_jax.run import engine
+cfgs = [schema.replace(schema.Config(), **{"robot.name": r, "seed": s, "sim.horizon": 0.4})
         for r in ("r0", "r1", "r2") for s in range(86)]  # 258 runs, padded to 512
-res = sweep.run_configs(cfgs)
+res = engine.run_configs(cfgs)
 split = len(sharding.shard_runs(np.zeros(512)).sharding.device_set)
 print(json.dumps({"devices": jax.local_device_count(), "split": split,
                   "metrics": [r.metrics for r in res]}))
@@ -44,7 +46,7 @@ def test_four_host_devices_match_one():
 
 
 def test_enable_host_devices_sets_xla_flags_once(monkeypatch):
-    from calm_jax import runtime
+    from calm_jax.run import runtime
 
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_foo=1")
     monkeypatch.delenv("CALM_JAX_HOST_DEVICES", raising=False)
@@ -62,7 +64,8 @@ def test_enable_host_devices_sets_xla_flags_once(monkeypatch):
 
 PER_DEVICE = """
 import json, jax, jax.numpy as jnp, numpy as np
-from calm_jax import lanes, sharding
+from calm_jax.core import lanes
+from calm_jax.core import sharding
 def live(s):
     return s[0] > 1
 def body(a, s):

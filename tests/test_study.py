@@ -1,5 +1,5 @@
 """Seed studies: a tiny study writes its table, summary and figure, compiles once for all its
-chunks, and its per-run metrics equal those of the same runs through sweep.run_configs."""
+chunks, and its per-run metrics equal those of the same runs through engine.run_configs."""
 
 import csv
 import dataclasses
@@ -10,16 +10,17 @@ import jax
 import numpy as np
 import pytest
 
-from calm_jax import config as C
-from calm_jax import study, sweep, tree
-from calm_jax.intervals import wilson_interval
-from calm_jax.job_metrics import METRIC_KEYS
-from calm_jax.rollout import TRACES
-from calm_jax.world import narrowest_opening, random_cluttered_world
+from calm_jax.config import schema
+from calm_jax.core import tree
+from calm_jax.run import engine, study
+from calm_jax.run.intervals import wilson_interval
+from calm_jax.run.report import METRIC_KEYS
+from calm_jax.sim.rollout import TRACES
+from calm_jax.worlds.world import narrowest_opening, random_cluttered_world
 
-SC = C.StudyConf(n=12, robots=["r0", "r1", "r2"], seeds_per_world=2, world_seed=5, seed=3,
+SC = schema.StudyConf(n=12, robots=["r0", "r1", "r2"], seeds_per_world=2, world_seed=5, seed=3,
                  chunk_worlds=1, table_batch=1)
-BASE = C.replace(C.Config(), **{"sim.horizon": 2.0, "world.n_pairs": 8})
+BASE = schema.replace(schema.Config(), **{"sim.horizon": 2.0, "world.n_pairs": 8})
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +37,7 @@ def test_study_enumerates_robots_worlds_and_seeds():
     assert len(runs) == 12 and {r.world_seed for r in runs} == {5, 6}
     assert [r.robot for r in runs[:3]] == ["r0", "r1", "r2"]
     assert [r.noise_seed for r in runs] == [3] * 3 + [4] * 3 + [5] * 3 + [6] * 3
-    assert len(study.study_runs(C.StudyConf(n=10, seeds_per_world=2))) == 10
+    assert len(study.study_runs(schema.StudyConf(n=10, seeds_per_world=2))) == 10
 
 
 def test_tiny_study_writes_csv_summary_and_figure(tiny):
@@ -64,10 +65,10 @@ def test_study_metrics_equal_run_configs(tiny):
     res, _, _ = tiny
     for ws in (5,):  # world 6 runs the same code in the second chunk
         rows = [r for r in res["rows"] if r["world_seed"] == ws]
-        cfgs = [C.replace(BASE, **{"world.name": "random", "world.table_seed": ws,
+        cfgs = [schema.replace(BASE, **{"world.name": "random", "world.table_seed": ws,
                                    "robot.name": r["robot"], "seed": r["noise_seed"]})
                 for r in rows]
-        ref = sweep.run_configs(cfgs)
+        ref = engine.run_configs(cfgs)
         for row, rr in zip(rows, ref, strict=True):
             assert rr.error is None
             for k in METRIC_KEYS:
@@ -82,7 +83,7 @@ def test_study_metrics_equal_run_configs(tiny):
 def test_batched_tables_equal_build_tables():
     """Same key, same world: the batched build (the study's settings, so its compiled builder
     is shared with the study fixture) equals build_tables."""
-    from calm_jax.lipschitz import build_tables
+    from calm_jax.model.lipschitz import build_tables
 
     w = random_cluttered_world(2)
     wc = BASE.world
@@ -117,7 +118,7 @@ def test_a_study_where_no_world_can_be_built_exits_1_with_the_reasons(monkeypatc
         raise ValueError(f"no layout for seed {seed}")
 
     monkeypatch.setattr(study, "random_cluttered_world", never)
-    cfg = C.replace(BASE, study=dataclasses.replace(SC, out=str(tmp_path), figure=False))
+    cfg = schema.replace(BASE, study=dataclasses.replace(SC, out=str(tmp_path), figure=False))
     with pytest.raises(SystemExit) as e:
         study.study_app(cfg)
     assert e.value.code == 1
@@ -134,13 +135,13 @@ def test_wilson_interval_known_values():
 
 
 def test_bad_study_config_is_an_error_before_compiling():
-    with pytest.raises(C.ConfigError, match="study.robots"):
-        study.run_study(BASE, C.StudyConf(robots=["r9"]))
-    with pytest.raises(C.ConfigError, match="study.n"):
-        study.run_study(BASE, C.StudyConf(n=0))
+    with pytest.raises(schema.ConfigError, match="study.robots"):
+        study.run_study(BASE, schema.StudyConf(robots=["r9"]))
+    with pytest.raises(schema.ConfigError, match="study.n"):
+        study.run_study(BASE, schema.StudyConf(n=0))
     # settings for which no random world exists, whatever the seed
-    with pytest.raises(C.ConfigError, match=r"study.min_opening = 1.5: .*1.514"):
-        study.run_study(BASE, C.StudyConf(min_opening=1.5))
-    with pytest.raises(C.ConfigError, match="study.n_obstacles = 6"):
-        study.run_study(BASE, C.StudyConf(n_obstacles=6))
+    with pytest.raises(schema.ConfigError, match=r"study.min_opening = 1.5: .*1.514"):
+        study.run_study(BASE, schema.StudyConf(min_opening=1.5))
+    with pytest.raises(schema.ConfigError, match="study.n_obstacles = 6"):
+        study.run_study(BASE, schema.StudyConf(n_obstacles=6))
     assert math.isfinite(study.peak_rss_mib())

@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from calm_jax import supervisor as sup
+from calm_jax.model import supervisor as sup
 
 DT = 0.02
 

@@ -8,9 +8,9 @@ import pytest
 from conftest import CLI
 from omegaconf import OmegaConf
 
-from calm_jax import config as C
-from calm_jax.job_metrics import objective_value
-from calm_jax.validate import validate
+from calm_jax.config import schema
+from calm_jax.config.validate import validate
+from calm_jax.run.report import objective_value
 
 
 def _row(t_goal, status=("reached",), c_eff=0.5):
@@ -18,17 +18,17 @@ def _row(t_goal, status=("reached",), c_eff=0.5):
 
 
 def test_objective_value_penalises_failed_runs_and_reduces_over_seeds():
-    obj = C.ObjectiveConf(metrics=["t_goal"], statistic="mean", penalty=100.0)
+    obj = schema.ObjectiveConf(metrics=["t_goal"], statistic="mean", penalty=100.0)
     rows = [_row(10.0), _row(20.0), _row(None, ("timeout",)), _row(5.0, ("reached", "collided"))]
     assert objective_value(obj, rows) == pytest.approx((10 + 20 + 100 + 100) / 4)
-    assert objective_value(C.ObjectiveConf(metrics=["t_goal"], statistic="median",
+    assert objective_value(schema.ObjectiveConf(metrics=["t_goal"], statistic="median",
                                            penalty=100.0), rows) == pytest.approx(60.0)
     # only the statuses named in `failed` count as failures (a null value always does)
-    lax = C.ObjectiveConf(metrics=["t_goal"], statistic="max", penalty=100.0, failed=[])
+    lax = schema.ObjectiveConf(metrics=["t_goal"], statistic="max", penalty=100.0, failed=[])
     assert objective_value(lax, rows) == 100.0
     assert objective_value(lax, rows[:2] + rows[3:]) == 20.0
     # several metrics: a list, in order (a multi-objective sweep)
-    two = C.ObjectiveConf(metrics=["t_goal", "c_eff"], statistic="min", penalty=-1.0)
+    two = schema.ObjectiveConf(metrics=["t_goal", "c_eff"], statistic="min", penalty=-1.0)
     assert objective_value(two, [_row(3.0, c_eff=0.25), _row(4.0)]) == [3.0, 0.25]
     # a non-finite value counts as the penalty for its own metric, a failed run for every one
     assert objective_value(two, [_row(float("inf"))]) == [-1.0, 0.5]
@@ -43,8 +43,8 @@ def test_objective_value_penalises_failed_runs_and_reduces_over_seeds():
     ({"objective.failed": ["crashed"]}, "objective.failed = ['crashed']"),
 ])
 def test_bad_objectives_are_config_errors(changes, field):
-    with pytest.raises(C.ConfigError) as e:
-        validate(C.replace(C.Config(), **changes))
+    with pytest.raises(schema.ConfigError) as e:
+        validate(schema.replace(schema.Config(), **changes))
     assert any(p.startswith(field) for p in e.value.problems), e.value.problems
 
 
@@ -79,19 +79,19 @@ def test_a_compiled_wider_window_is_reused_with_identical_metrics(monkeypatch):
     """A sweeper's next batch may need a smaller active-cell window than one already compiled
     (e.g. a smaller eps): it reuses that program (a wider window only adds masked cells) and
     gets the metrics of its own program, bit for bit."""
-    from calm_jax import sweep
-    from calm_jax.params import static_for, window_for
+    from calm_jax.config.lower import static_for, window_for
+    from calm_jax.run import engine
 
-    monkeypatch.setattr(sweep, "_COMPILED", {})
-    narrow = C.replace(C.Config(), **{"sim.horizon": 0.2, "robot.name": "r2"})
-    wide = C.replace(narrow, **{"perception.sigma_max": 0.3})
+    monkeypatch.setattr(engine, "_COMPILED", {})
+    narrow = schema.replace(schema.Config(), **{"sim.horizon": 0.2, "robot.name": "r2"})
+    wide = schema.replace(narrow, **{"perception.sigma_max": 0.3})
     assert window_for([narrow], 0.5) < window_for([wide], 0.5)
-    own = sweep.run_configs([narrow])[0].metrics
-    sweep.run_configs([wide])
-    n = sweep.compile_count()
-    again = sweep.run_configs([narrow])[0].metrics
-    assert sweep.compile_count() == n  # no new compilation
-    wider = [s for s in sweep._COMPILED if s.window == window_for([wide], 0.5)]
+    own = engine.run_configs([narrow])[0].metrics
+    engine.run_configs([wide])
+    n = engine.compile_count()
+    again = engine.run_configs([narrow])[0].metrics
+    assert engine.compile_count() == n  # no new compilation
+    wider = [s for s in engine._COMPILED if s.window == window_for([wide], 0.5)]
     assert wider and static_for(narrow, window_for([narrow], 0.5)) not in wider
     assert again == own
 
@@ -131,9 +131,9 @@ def test_the_optuna_preset_composes_over_the_defaults():
     from hydra.core.singleton import Singleton
 
     state = copy.deepcopy(Singleton.get_state())  # (left as found, for Hydra's own suites)
-    C.register_configs()
+    schema.register_configs()
     try:
-        with initialize_config_dir(config_dir=C.CONF_DIR, version_base="1.3"):
+        with initialize_config_dir(config_dir=schema.CONF_DIR, version_base="1.3"):
             cfg = compose("config", overrides=["hparams_search=r2_optuna"],
                           return_hydra_config=True)
     finally:

@@ -33,7 +33,7 @@ def parameters(name: str) -> tuple[str, ...]:
 
 def make_dynamics(conf) -> Dynamics:
     """The dynamics a config section names (``dynamics.name`` and its parameters), from a
-    :class:`calm_jax.config.DynamicsConf` or a bare name."""
+    :class:`calm_jax.config.schema.DynamicsConf` or a bare name."""
     if isinstance(conf, str):
         return DYNAMICS[conf]()
     return DYNAMICS[conf.name](**{k: float(getattr(conf, k)) for k in parameters(conf.name)})

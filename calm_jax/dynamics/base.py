@@ -13,12 +13,12 @@ import jax
 class Dynamics(Protocol):
     """A control-affine robot. Implementations are frozen dataclasses of Python floats
     (hashable: they are part of the compiled program's static signature,
-    :class:`calm_jax.params.Static`).
+    :class:`calm_jax.sim.params.Static`).
 
     Shapes: state x (n,), input u (m,) with m = 2 (the filter's closed form is 2-D), planar
     points (2,). The state is split into J error blocks (the position first, then the
     coordinates with their own sensor, e.g. the heading), each with an error bound
-    (:meth:`error_bounds`) and its own Lipschitz constants (:mod:`calm_jax.lipschitz`):
+    (:meth:`error_bounds`) and its own Lipschitz constants (:mod:`calm_jax.model.lipschitz`):
     |m(x) - m(x_hat)| <= sum_j L_j eps_j over the full state.
     """
 
@@ -54,7 +54,7 @@ class Dynamics(Protocol):
 
     def input_box(self, v_max: jax.Array) -> jax.Array:
         """The filter's input box at the speed cap v_max: (2, m) rows (lower, upper), or a
-        scalar half-width for the symmetric box (:func:`calm_jax.filter.safety_filter`)."""
+        scalar half-width for the symmetric box (:func:`calm_jax.model.filter.qp.safety_filter`)."""
 
     def position_rate(self, v_max):
         """Bound on |p_i'| per axis at the speed cap v_max (the envelope window's reach)."""

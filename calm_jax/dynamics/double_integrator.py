@@ -29,7 +29,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from calm_jax.perception import bounded_noise
+from calm_jax.dynamics.noise import bounded_noise
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,25 +1,25 @@
 """``hydra/launcher=batched``: run a whole Hydra sweep of calm_jax jobs as batched rollouts.
 
 ``launch`` composes every job's config exactly as Hydra's BasicLauncher does, hands all the
-calm_jax job configs at once to :func:`calm_jax.sweep.run_configs` (validation, grouping by
+calm_jax job configs at once to :func:`calm_jax.run.engine.run_configs` (validation, grouping by
 static signature, ONE jit-compiled vmapped rollout per group), then runs each job through
 Hydra's own :func:`hydra.core.utils.run_job`, so every job folder still gets ``.hydra/``, its
 log and ``metrics.json``, callbacks run, and the returned ``JobReturn`` objects are the usual
 ones (an invalid job is FAILED with its ConfigError, the others COMPLETED). Each calm_jax job
-runs inside :func:`calm_jax.handoff.offering` of its precomputed result, which its task function
-takes by its resolved config's key (:func:`calm_jax.handoff.take`). After the jobs it writes
+runs inside :func:`calm_jax.run.handoff.offering` of its precomputed result, which its task function
+takes by its resolved config's key (:func:`calm_jax.run.handoff.take`). After the jobs it writes
 ``summary.csv`` at ``hydra.sweep.dir`` (:mod:`.summary`) and logs how many compilations of the
 batched rollout the sweep made and its wall time.
 
 Resume (:mod:`.markers`): a job is complete when its folder holds ``metrics.json`` and the
 marker ``complete.json``, written only AFTER the job COMPLETED, with the sha256 of the job's key
-(:func:`calm_jax.sweep.job_key` of its resolved config) and of its output files. Before
+(:func:`calm_jax.run.engine.job_key` of its resolved config) and of its output files. Before
 batching, every job whose marker matches is skipped ("N of M jobs already complete, skipped"):
 it is not simulated again, but still goes through ``run_job`` with a task function that returns
 its stored metrics without rewriting them. A sweep interrupted (Ctrl-C, kill) therefore resumes
 when the SAME command is rerun with the same ``hydra.sweep.dir`` (Hydra's default one is
 time-stamped: pass it explicitly); a job interrupted before its marker is recomputed. The job
-identity is the resolved config and the code (calm_jax.provenance), so a code change
+identity is the resolved config and the code (calm_jax.run.provenance), so a code change
 recomputes too. Options (``hydra.launcher.<name>=...``):
 
 - ``rerun`` (default false): true recomputes every job, complete or not.
@@ -28,8 +28,8 @@ recomputes too. Options (``hydra.launcher.<name>=...``):
 Configs that are not calm_jax configs (Hydra's own launcher test suites, other apps) are not
 precomputed (and never skipped): their task function just runs, as with the basic launcher.
 
-Hydra's plugin scan imports this module: it imports only the jax-free ``calm_jax.handoff`` and
-``calm_jax.results``; jax and the rest of calm_jax are imported when a sweep has calm_jax jobs.
+Hydra's plugin scan imports this module: it imports only the jax-free ``calm_jax.run.handoff`` and
+``calm_jax.io.files``; jax and the rest of calm_jax are imported when a sweep has calm_jax jobs.
 """
 
 # no `from __future__ import annotations`: Hydra's plugin scan executes this module before
@@ -57,14 +57,14 @@ from hydra.plugins.launcher import Launcher
 from hydra.types import HydraContext, TaskFunction
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
-from calm_jax import handoff, provenance
-from calm_jax.results import METRICS_FILE
+from calm_jax.io.files import METRICS_FILE
+from calm_jax.run import handoff, provenance
 from hydra_plugins.calm_batched_launcher import markers, summary
 
 log = logging.getLogger(__name__)
 
 CALM_KEYS = ("world", "robot", "perception", "supervisor", "sim", "seed")
-"""Top-level keys every calm_jax job config has (calm_jax.config.Config)."""
+"""Top-level keys every calm_jax job config has (calm_jax.config.schema.Config)."""
 
 
 @dataclass
@@ -103,8 +103,8 @@ class _Job:
     sweep_config: DictConfig
     task_config: DictConfig | None = None  # resolved task config (calm_jax jobs only)
     out_dir: Path | None = None  # the job's folder (absolute; calm_jax jobs only)
-    key: str | None = None  # calm_jax.sweep.job_key of task_config
-    result: Any = None  # calm_jax.sweep.JobResult
+    key: str | None = None  # calm_jax.run.engine.job_key of task_config
+    result: Any = None  # calm_jax.run.engine.JobResult
     stored: dict | None = None  # metrics of a previous run that completed this job (skipped)
 
 
@@ -112,7 +112,7 @@ def _stored_task(metrics: dict, idx: int, out_dir: Path) -> TaskFunction:
     """Task function of a skipped job: what its stored metrics say it returned (its objective,
     or the metrics), files left untouched."""
     def task(cfg: DictConfig) -> Any:
-        from calm_jax.job_metrics import returned_value
+        from calm_jax.run.report import returned_value
 
         log.info(f"job {idx}: complete from an earlier run ({out_dir / METRICS_FILE}), skipped")
         return returned_value(metrics)
@@ -219,16 +219,16 @@ class BatchedLauncher(Launcher):
                 job.task_config, job.out_dir = resolved
         calm = [j for j in jobs if j.task_config is not None]
 
-        sweep = None
+        engine = None
         compiles_before = 0
         n_skipped = 0
         if calm:
-            from calm_jax import sweep  # heavy (jax): only when there is calm_jax work
+            from calm_jax.run import engine  # heavy (jax): only when there is calm_jax work
 
-            compiles_before = sweep.compile_count()
+            compiles_before = engine.compile_count()
             for job in calm:
                 try:
-                    job.key = sweep.job_key(job.task_config)
+                    job.key = engine.job_key(job.task_config)
                 except Exception as e:  # its task function raises it again: its job FAILS
                     log.warning(f"job {job.idx}: not batched ({e})")
             if not self.rerun:
@@ -238,7 +238,7 @@ class BatchedLauncher(Launcher):
                              "(hydra.launcher.rerun=true recomputes them)")
             todo = [j for j in calm if j.stored is None and j.key is not None]
             if todo:
-                self._precompute(sweep, todo)
+                self._precompute(engine, todo)
 
         runs: list[JobReturn] = []
         try:
@@ -252,7 +252,7 @@ class BatchedLauncher(Launcher):
             raise
 
         if calm:
-            compiles = sweep.compile_count() - compiles_before
+            compiles = engine.compile_count() - compiles_before
             wall = time.perf_counter() - t_start
             summary_path = self._write_summary(sweep_dir, jobs, runs)
             n_failed = sum(r.status == JobStatus.FAILED for r in runs)
@@ -309,12 +309,12 @@ class BatchedLauncher(Launcher):
             job_subdir_key="hydra.sweep.subdir",
         )
 
-    def _precompute(self, sweep, calm: list[_Job]) -> None:
-        from calm_jax import runtime
+    def _precompute(self, engine, calm: list[_Job]) -> None:
+        from calm_jax.run import runtime
 
         progress = runtime.default_progress if self.progress else None
         try:
-            results = sweep.run_configs([j.task_config for j in calm], progress=progress)
+            results = engine.run_configs([j.task_config for j in calm], progress=progress)
         except Exception:  # a library failure: let every task function run its own job
             log.exception("batched precompute failed; running the jobs one by one")
             return

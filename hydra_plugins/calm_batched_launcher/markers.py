@@ -1,19 +1,19 @@
 """Resume markers of the batched launcher: pure functions of a job folder (no Hydra).
 
 A job's folder is complete when it holds ``metrics.json`` and the marker ``complete.json``,
-written (atomically, by :func:`calm_jax.results.write_atomic`) only after the job COMPLETED. The
-marker records the sha256 of the job's key (:func:`calm_jax.sweep.job_key` of its resolved
-config), the identity of the code that computed it (:func:`calm_jax.provenance.code_identity`:
+written (atomically, by :func:`calm_jax.io.files.write_atomic`) only after the job COMPLETED. The
+marker records the sha256 of the job's key (:func:`calm_jax.run.engine.job_key` of its resolved
+config), the identity of the code that computed it (:func:`calm_jax.run.provenance.code_identity`:
 the package version and a hash of its sources) and the sha256 of every output file present
 then; the folder counts as complete only while all three still match, so a rerun after a code
-change recomputes. Imports only the jax-free :mod:`calm_jax.results` (Hydra's plugin scan runs it).
+change recomputes. Imports only the jax-free :mod:`calm_jax.io.files` (Hydra's plugin scan runs it).
 """
 
 import hashlib
 import json
 from pathlib import Path
 
-from calm_jax.results import METRICS_FILE, RECORDS_FILE, write_atomic
+from calm_jax.io.files import METRICS_FILE, RECORDS_FILE, write_atomic
 
 MARKER_FILE = "complete.json"
 """Written in a job's folder after the job COMPLETED: sha256 of its job key and of its files."""
@@ -56,7 +56,7 @@ def unmark(out_dir: Path) -> None:
     out_dir = Path(out_dir)
     (out_dir / MARKER_FILE).unlink(missing_ok=True)
     for name in (*OUTPUT_FILES, MARKER_FILE):
-        for tmp in out_dir.glob(f".{name}.*.tmp"):  # calm_jax.results.write_atomic's
+        for tmp in out_dir.glob(f".{name}.*.tmp"):  # calm_jax.io.files.write_atomic's
             tmp.unlink(missing_ok=True)
 
 
@@ -64,7 +64,7 @@ def mark_complete(out_dir: Path, key: str, job: int, overrides: str, code: dict
                   ) -> Path | None:
     """Write the marker of a job that just COMPLETED (atomically, after its files): sha256 of
     its key, the code identity, sha256 of its output files, its number and overrides; -> the
-    marker, or None (no marker) when out_dir holds no ``metrics.json`` (not a calm_jax.cli
+    marker, or None (no marker) when out_dir holds no ``metrics.json`` (not a calm_jax.cli.app
     task function)."""
     out_dir = Path(out_dir)
     files = {name: sha256((out_dir / name).read_bytes())

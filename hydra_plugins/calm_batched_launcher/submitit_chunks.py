@@ -1,9 +1,9 @@
 """``hydra/launcher=batched_submitit_slurm`` (or ``batched_submitit_local``): the batched
 launcher, with the rollouts sent to a cluster through submitit in chunks.
 
-Jobs are validated and grouped by their compiled signature (:func:`calm_jax.params.group_key`)
+Jobs are validated and grouped by their compiled signature (:func:`calm_jax.config.lower.group_key`)
 here, each group is split into chunks of at most ``chunk_size`` Hydra jobs, and each chunk is
-ONE submitit job (a Slurm array task) that runs :func:`calm_jax.sweep.run_configs` on its node:
+ONE submitit job (a Slurm array task) that runs :func:`calm_jax.run.engine.run_configs` on its node:
 one batched rollout, one compilation per chunk, on the node's accelerator where it has one
 (``gpus_per_node``). The results come back pickled; every Hydra job then runs here as with
 ``hydra/launcher=batched`` (its ``.hydra/``, ``metrics.json`` and resume marker in its folder,
@@ -76,20 +76,20 @@ SLURM_ONLY = ("partition", "qos", "comment", "constraint", "exclude", "gres",
 def run_chunk(cfgs: list) -> tuple[list, int]:
     """On the node: one batched call of every job of a chunk; -> (their JobResults, how many
     times this process compiled the batched rollout)."""
-    from calm_jax import runtime
+    from calm_jax.run import runtime
 
     runtime.setup_process()
-    from calm_jax import sweep
+    from calm_jax.run import engine
 
-    results = sweep.run_configs(cfgs, progress=runtime.default_progress)
-    return results, sweep.compile_count()
+    results = engine.run_configs(cfgs, progress=runtime.default_progress)
+    return results, engine.compile_count()
 
 
 def chunks_of(cfgs: list, chunk_size: int) -> tuple[list[list[int]], dict[int, Any]]:
     """Configs split into chunks of at most chunk_size valid jobs that share a group key (so a
-    chunk is one compiled call, :func:`calm_jax.sweep.group_jobs`); -> (chunks of indices into
+    chunk is one compiled call, :func:`calm_jax.run.engine.group_jobs`); -> (chunks of indices into
     cfgs, {index: JobResult} of the invalid ones)."""
-    from calm_jax.sweep import group_jobs
+    from calm_jax.run.engine import group_jobs
 
     groups, invalid = group_jobs(cfgs)
     chunks = [[job.index for job in g[lo:lo + chunk_size]] for g in groups.values()
@@ -129,9 +129,9 @@ class ChunkedSubmititLauncher(BatchedLauncher):
     def _precompute(self, sweep, calm: list) -> None:
         import submitit
 
-        from calm_jax import config as C
+        from calm_jax.config import schema
 
-        cfgs = [C.to_config(j.task_config) for j in calm]
+        cfgs = [schema.to_config(j.task_config) for j in calm]
         chunks, invalid = chunks_of(cfgs, self.chunk_size)
         for i, res in invalid.items():
             calm[i].result = res
@@ -145,7 +145,7 @@ class ChunkedSubmititLauncher(BatchedLauncher):
         log.info(f"Submitted {len(chunks)} chunk(s) of at most {self.chunk_size} jobs "
                  f"({self.executor}: {', '.join(str(h.job_id) for h in handles)}); "
                  f"logs in {self.folder}")
-        from calm_jax.sweep import JobResult
+        from calm_jax.run.engine import JobResult
 
         compiles = []
         for chunk, handle in zip(chunks, handles, strict=True):

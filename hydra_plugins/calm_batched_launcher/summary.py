@@ -12,15 +12,15 @@ from typing import Any
 from hydra.core.utils import JobReturn, JobStatus
 from omegaconf import DictConfig
 
-from calm_jax.results import write_atomic
+from calm_jax.io.files import write_atomic
 
 
 def columns(objective: bool = False) -> list[str]:
     """The summary's columns, in order (``objective`` after the metrics when a job has one)."""
-    from calm_jax import config as C
-    from calm_jax.job_metrics import METRIC_KEYS, identifying_fields
+    from calm_jax.config import schema
+    from calm_jax.run.report import METRIC_KEYS, identifying_fields
 
-    return ["job", "overrides", "status", *identifying_fields(C.Config()), "seeds",
+    return ["job", "overrides", "status", *identifying_fields(schema.Config()), "seeds",
             *METRIC_KEYS, *(["objective"] if objective else []), "certificate", "error"]
 
 
@@ -42,13 +42,13 @@ def job_row(idx: int, overrides: str, task_config: DictConfig, ret: JobReturn,
             metrics: dict | None = None) -> dict[str, Any]:
     """A calm_jax job's row: metrics from its return value (COMPLETED, when it returned its
     metrics) or else the given ``metrics`` (precomputed or stored; None if there are none)."""
-    from calm_jax import config as C
-    from calm_jax.job_metrics import METRIC_KEYS, identifying_fields
+    from calm_jax.config import schema
+    from calm_jax.run.report import METRIC_KEYS, identifying_fields
 
-    ident_keys = list(identifying_fields(C.Config()))
+    ident_keys = list(identifying_fields(schema.Config()))
     row: dict[str, Any] = {"job": idx, "overrides": overrides, "status": ret.status.name}
     try:
-        cfg = C.to_config(task_config)
+        cfg = schema.to_config(task_config)
         row.update(identifying_fields(cfg))
         row["seeds"] = cfg.seeds
     except Exception:  # its task function raises this too: the row's error column says why

@@ -1,0 +1,1 @@
+"""Layer 7: atomic result files, figures and the animation."""

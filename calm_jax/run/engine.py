@@ -1,0 +1,242 @@
+"""Many configs -> one batched parameter pytree -> one rollout per static group -> per-job
+results.
+
+Jobs are validated first (a bad job gets its error; the others still run), expanded along their
+seed axis, grouped by :func:`calm_jax.config.lower.group_key`, and each group runs as ONE
+jit-compiled vmapped rollout (in fixed-size chunks when large). Each job's world is built once,
+by validation, and carried forward; the Lipschitz tables are built once per distinct world and
+padded to the group's common shape.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import numpy as np
+
+from calm_jax.config import schema
+from calm_jax.config.lower import group_key, run_params, static_for, window_for
+from calm_jax.config.validate import validate_job
+from calm_jax.core import tree
+from calm_jax.core.sharding import stack_params
+from calm_jax.dynamics import Dynamics
+from calm_jax.model.lipschitz import LipschitzTables, build_tables
+from calm_jax.run.report import job_metrics, run_metrics
+from calm_jax.sim.params import RunParams, Static
+from calm_jax.sim.rollout import TRACES, batch_rollout
+from calm_jax.worlds.world import World, pad_world
+
+MAX_CHUNK = 4096
+"""Runs per compiled call; larger groups run in chunks of this size (padded, no recompile)."""
+REUSE_FACTOR = 8
+"""A batch is padded up to a size already compiled for its signature when that is at most this
+many times its own padded size (a sweeper's last, smaller batch of trials: no recompile)."""
+_COMPILED: dict[Static, set[int]] = {}
+
+
+def compiled_static(static: Static, max_window: int) -> Static:
+    """``static``, or one this process already compiled that differs only by a larger window
+    (at most ``max_window``, the grid): a wider window holds more cells, masked out, so results
+    are the same and a sweeper's next batch needs no new compilation; -> the smallest such."""
+    same = [s for s in _COMPILED if static.window <= s.window <= max_window
+            and dataclasses.replace(s, window=static.window) == static]
+    return min(same, key=lambda s: s.window) if same else static
+
+
+def chunk_size(static: Static, n: int) -> int:
+    """Runs per compiled call for n runs: n padded to a power of two (so sweeps of similar size
+    share a compilation) or to a size this process already compiled for ``static`` (at most
+    REUSE_FACTOR times larger), at most MAX_CHUNK."""
+    own = min(1 << (n - 1).bit_length(), MAX_CHUNK)
+    done = [c for c in _COMPILED.get(static, ()) if own <= c <= REUSE_FACTOR * own]
+    chunk = min(done) if done else own
+    _COMPILED.setdefault(static, set()).add(chunk)
+    return chunk
+
+
+@dataclasses.dataclass
+class JobResult:
+    """One job's outcome: ``metrics`` (dict; per-seed rows under "seeds" when seeds > 1),
+    ``records`` (per-step arrays when sim.record or sim.animate, else None; a list per seed
+    when seeds > 1), ``world`` (the job's unpadded world) or ``error`` (a ConfigError)."""
+
+    metrics: dict | None = None
+    records: dict | list | None = None
+    error: Exception | None = None
+    world: World | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """A validated job: its config and the (unpadded) world validation built for it."""
+
+    index: int
+    cfg: schema.Config
+    world: World
+
+
+def compile_count() -> int:
+    """How many times the batched rollout has been traced (= compiled) in this process."""
+    return TRACES["batch_rollout"]
+
+
+def job_key(cfg) -> str:
+    """A job's identity: its resolved config (not its position in a sweep)."""
+    return json.dumps(dataclasses.asdict(schema.to_config(cfg)), sort_keys=True, default=str)
+
+
+def _world_key(wc: schema.WorldConf) -> tuple:
+    """Hashable identity of a world config (lists become tuples)."""
+    return tuple(sorted((k, tuple(v) if isinstance(v, list) else v)
+                        for k, v in dataclasses.asdict(wc).items()))
+
+
+TABLE_CACHE_SIZE = 64
+"""Padded worlds and tables kept between calls (tests and tuning loops rerun the same worlds)."""
+_TABLE_CACHE: OrderedDict[tuple, tuple[World, LipschitzTables]] = OrderedDict()
+
+
+def _padded_with_tables(key: tuple, world: World, shape: tuple[int, int, int], dyn: Dynamics):
+    """The world (built from the world config with identity ``key``) padded to ``shape`` =
+    (obstacles, beacons, route points), and its Lipschitz tables (host arrays); cached."""
+    k = (key, shape, dyn)
+    if k in _TABLE_CACHE:
+        _TABLE_CACHE.move_to_end(k)
+        return _TABLE_CACHE[k]
+    wc = schema.WorldConf(**dict(key))
+    world = pad_world(world, *shape)
+    tables = build_tables(jax.random.key(wc.table_seed), world, wc.cell, wc.n_pairs,
+                          certified=wc.certified, dyn=dyn)
+    _TABLE_CACHE[k] = world, jax.device_get(tables)
+    if len(_TABLE_CACHE) > TABLE_CACHE_SIZE:
+        _TABLE_CACHE.popitem(last=False)
+    return _TABLE_CACHE[k]
+
+
+def _pad_grid(tables: LipschitzTables, nx: int, ny: int) -> LipschitzTables:
+    s = tables.slopes
+    pad = [(0, nx - s.shape[0]), (0, ny - s.shape[1])] + [(0, 0)] * (s.ndim - 2)
+    return tables.replace(slopes=np.pad(np.asarray(s), pad))
+
+
+@dataclasses.dataclass
+class Group:
+    """Everything one compiled call needs: stacked worlds and tables, per-run parameters,
+    the static signature, and which (job index, seed) each run belongs to."""
+
+    worlds: World
+    tables: Any
+    params: list[RunParams]
+    static: Static
+    runs: list[tuple[int, int]]
+
+
+def build_group(jobs: list[Job]) -> Group:
+    """Worlds (padded to a common shape), their tables (built once per distinct world) and the
+    runs of validated jobs that share a group key (host-side)."""
+    cfg0 = jobs[0].cfg
+    worlds = {}
+    for job in jobs:
+        worlds.setdefault(_world_key(job.cfg.world), job.world)
+    shape = tuple(max(getattr(w, f) for w in worlds.values())
+                  for f in ("n_obstacles", "n_beacons", "n_route"))
+    static = static_for(cfg0)
+    built = [_padded_with_tables(k, w, shape, static.dynamics) for k, w in worlds.items()]
+    nx = max(t.slopes.shape[0] for _, t in built)
+    ny = max(t.slopes.shape[1] for _, t in built)
+    keys = list(worlds)
+    runs, params = [], []
+    for job in jobs:
+        wi = keys.index(_world_key(job.cfg.world))
+        for s in range(job.cfg.seed, job.cfg.seed + job.cfg.seeds):
+            runs.append((job.index, s))
+            params.append(run_params(job.cfg, s, wi))
+    # the window never exceeds the grid (validate() rejects configs whose box would not fit)
+    window = min(window_for([j.cfg for j in jobs], cfg0.world.cell), nx, ny)
+    return Group(worlds=tree.stack([w for w, _ in built]),
+                 tables=tree.stack([_pad_grid(t, nx, ny) for _, t in built]),
+                 params=params, static=dataclasses.replace(static, window=window), runs=runs)
+
+
+def validated_jobs(cfgs: list[Any]) -> list[Job]:
+    """Validate configs (Config or DictConfig) into jobs; raises the first ConfigError."""
+    return [Job(j, *validate_job(schema.to_config(c))) for j, c in enumerate(cfgs)]
+
+
+def seed_group(cfg: schema.Config, n: int) -> Group:
+    """The group of n jobs of one config with seeds 0 .. n - 1 (validated once): benchmarks and
+    gradient experiments batch seeds this way."""
+    cfg, world = validate_job(schema.to_config(cfg))
+    return build_group([Job(i, schema.replace(cfg, seed=i), world) for i in range(n)])
+
+
+def group_jobs(cfgs: list[Any]) -> tuple[dict[tuple, list[Job]], dict[int, JobResult]]:
+    """Validate jobs (Config or DictConfig) and group the valid ones by
+    :func:`calm_jax.config.lower.group_key`; -> (groups, {index: JobResult(error=...)} of the
+    others)."""
+    groups: dict[tuple, list[Job]] = {}
+    invalid: dict[int, JobResult] = {}
+    for j, raw in enumerate(cfgs):
+        try:
+            cfg, world = validate_job(schema.to_config(raw))
+        except (schema.ConfigError, ValueError, TypeError) as e:
+            invalid[j] = JobResult(error=e if isinstance(e, schema.ConfigError)
+                                   else schema.ConfigError([str(e)]))
+            continue
+        groups.setdefault(group_key(cfg), []).append(Job(j, cfg, world))
+    return groups, invalid
+
+
+def run_configs(cfgs: list[Any], *, progress: Callable[[str], None] | None = None
+                ) -> list[JobResult]:
+    """Run every job (Config or DictConfig); one compiled call per group.
+
+    Invalid jobs get ``JobResult(error=...)`` and do not stop the others.
+    """
+    say = progress or (lambda msg: None)
+    groups, invalid = group_jobs(cfgs)
+    results = [invalid.get(j) or JobResult() for j in range(len(cfgs))]
+    for gi, jobs in enumerate(groups.values()):
+        _run_group(jobs, results, say, f"group {gi + 1}/{len(groups)}")
+    return results
+
+
+def _run_group(jobs: list[Job], results: list[JobResult], say, name: str) -> None:
+    t0 = time.perf_counter()
+    g = build_group(jobs)
+    g.static = compiled_static(g.static, min(g.tables.slopes.shape[1:3]))
+    say(f"{name}: {g.tables.slopes.shape[0]} world(s) and Lipschitz tables ready in "
+        f"{time.perf_counter() - t0:.1f} s")
+    fn = batch_rollout(g.static)
+    n = len(g.params)
+    chunk = chunk_size(g.static, n)
+    metrics, records = [], []
+    for lo in range(0, n, chunk):
+        part = g.params[lo:lo + chunk]
+        part += [part[-1]] * (chunk - len(part))  # pad the last chunk: same shape, no recompile
+        t0 = time.perf_counter()
+        m, rec = fn(g.worlds, g.tables, stack_params(part))
+        metrics.append(jax.device_get(m))
+        records.append(jax.device_get(rec) if rec is not None else None)
+        dt = time.perf_counter() - t0
+        say(f"{name}: runs {lo + 1}-{min(lo + chunk, n)} of {n} "
+            f"({chunk * g.static.n_steps / dt:,.0f} robot-steps/s incl. compile) in {dt:.1f} s")
+    rows: dict[int, list[dict]] = {}
+    recs: dict[int, list[dict]] = {}
+    for r, (j, s) in enumerate(g.runs):
+        c, i = divmod(r, chunk)
+        rows.setdefault(j, []).append(run_metrics(metrics[c], i) | {"seed": s})
+        if records[c] is not None:
+            recs.setdefault(j, []).append({k: v[i] for k, v in records[c].items()})
+    for job in jobs:
+        res = results[job.index]
+        res.metrics = job_metrics(job.cfg, rows[job.index])
+        res.world = job.world
+        rec = recs.get(job.index)
+        res.records = rec[0] if rec and job.cfg.seeds == 1 else rec

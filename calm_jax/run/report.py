@@ -1,0 +1,116 @@
+"""A job's metrics as written to ``metrics.json`` (DESIGN §5): the per-run metric keys, the
+conversion of a batch's arrays to Python values, the summary over a job's seeds and the fields
+that identify a job (host-side, plain Python and numpy)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from calm_jax.config import schema
+from calm_jax.model.certificate import failed_names
+from calm_jax.model.status import status_names
+from calm_jax.run.intervals import wilson_interval
+
+METRIC_KEYS = ("reached_goal", "collided", "min_true_h", "c_eff", "cbf_active_frac",
+               "mean_intervention", "t_goal", "n_switches", "mean_beta", "infeasible_steps",
+               "p1_violation_frac", "certified")
+"""The per-run metrics of DESIGN §5 and ``certified`` (plus identifying fields added per job, and
+``certificate``: the names of the guarantee's preconditions that failed)."""
+PROPORTIONS = ("reached_goal", "collided", "certified")
+"""Boolean metrics: their seed summary is a rate with a Wilson interval."""
+EXTRA_KEYS = ("final_progress", "mean_margin")
+"""Per-run diagnostics written beside the metric keys (and summarised over seeds)."""
+OBJECTIVE_KEYS = METRIC_KEYS + EXTRA_KEYS
+"""The metrics an objective (``objective.metrics``) may name."""
+STATISTICS = {"mean": np.mean, "median": np.median, "min": np.min, "max": np.max}
+"""Statistics of an objective over a job's seeds (``objective.statistic``)."""
+
+
+def to_python(v):
+    """A 0-d array as a Python bool, int or float (NaN -> None, JSON's null)."""
+    v = np.asarray(v)
+    if v.dtype == bool:
+        return bool(v)
+    if np.issubdtype(v.dtype, np.integer):
+        return int(v)
+    f = float(v)
+    return None if math.isnan(f) else f
+
+
+def identifying_fields(cfg: schema.Config) -> dict:
+    """The config fields that identify a job in metrics.json and summary.csv."""
+    return {"world": cfg.world.name, "robot": cfg.robot.name, "seed": cfg.seed,
+            "sigma_max": cfg.perception.sigma_max, "gamma": cfg.robot.gamma,
+            "T": cfg.supervisor.T, "T_hold": cfg.supervisor.T_hold,
+            "eta_rel": cfg.supervisor.eta_rel, "eta_up": cfg.supervisor.eta_up,
+            "h_rel": cfg.supervisor.h_rel, "h_up": cfg.supervisor.h_up,
+            "experiment": cfg.experiment}
+
+
+def run_metrics(m: dict, i: int) -> dict:
+    """Python metrics of run i of a batch (DESIGN §5 keys, the certificate, status names)."""
+    out = {k: to_python(m[k][i]) for k in METRIC_KEYS}
+    out["certificate"] = failed_names(m["certificate"][i])
+    out["status"] = status_names(int(m["status"][i]))
+    for k in EXTRA_KEYS:
+        out[k] = to_python(m[k][i])
+    return out
+
+
+def seed_summary(rows: list[dict]) -> dict:
+    """Mean and 95% interval of every metric over a job's seeds: Wilson for the proportions
+    (:data:`PROPORTIONS`), the normal approximation for the rest."""
+    out = {}
+    for k in METRIC_KEYS + EXTRA_KEYS:
+        vals = np.array([np.nan if r[k] is None else float(r[k]) for r in rows])
+        ok = vals[~np.isnan(vals)]
+        if len(ok) == 0:
+            out[k] = {"mean": None, "ci95": None, "n": 0}
+            continue
+        if k in PROPORTIONS:
+            out[k] = {"mean": float(ok.mean()), "ci95": wilson_interval(int(ok.sum()), len(ok)),
+                      "n": len(ok)}
+            continue
+        with np.errstate(invalid="ignore"):  # inf values (c_eff with no opening passed)
+            half = 1.96 * ok.std(ddof=1) / math.sqrt(len(ok)) if len(ok) > 1 else 0.0
+        out[k] = {"mean": float(ok.mean()), "ci95": [float(ok.mean() - half),
+                                                     float(ok.mean() + half)], "n": len(ok)}
+    return out
+
+
+def objective_value(obj: schema.ObjectiveConf, rows: list[dict]) -> float | list[float]:
+    """The value a job returns to a sweeper (:class:`calm_jax.config.schema.ObjectiveConf`): per
+    metric, ``obj.statistic`` over the seeds of the metric, where a run that failed (a status
+    in ``obj.failed``; a null or non-finite value) counts as ``obj.penalty``. -> a float for one
+    metric, a list for several."""
+    values = []
+    for name in obj.metrics:
+        per_seed = []
+        for r in rows:
+            v = r[name]
+            failed = (v is None or not math.isfinite(float(v))
+                      or any(s in obj.failed for s in r["status"]))
+            per_seed.append(float(obj.penalty) if failed else float(v))
+        values.append(float(STATISTICS[obj.statistic](per_seed)))
+    return values[0] if len(values) == 1 else values
+
+
+def job_metrics(cfg: schema.Config, rows: list[dict]) -> dict:
+    """A job's metrics.json content from its per-seed rows: the identifying fields and the one
+    row (seeds = 1), or every row and their summary (seeds > 1); with an objective set, also
+    its value under ``objective``."""
+    ident = identifying_fields(cfg)
+    if cfg.seeds == 1:
+        out = {**ident, **rows[0]}
+    else:
+        out = {**ident, "seeds": rows, "n_seeds": len(rows), "summary": seed_summary(rows)}
+    if cfg.objective.metrics:
+        out["objective"] = objective_value(cfg.objective, rows)
+    return out
+
+
+def returned_value(metrics: dict):
+    """What a job returns to Hydra: its objective when one is set, else its metrics."""
+    return metrics["objective"] if "objective" in metrics else metrics
