@@ -275,7 +275,7 @@ def test_cli_bad_values_exit_2_with_one_line(run_app, capsys, tmp_path, arg, nee
 @pytest.fixture(scope="module")
 def batch():
     """Three runs of one job (seeds 0-2, 10 steps), their rollout and unpoisoned metrics."""
-    g = engine.build_group(engine.validated_jobs([schema.replace(schema.Config(), **{
+    g = engine.Engine().build_group(engine.validated_jobs([schema.replace(schema.Config(), **{
         "sim.horizon": 0.2,
                                                                           "seeds": 3})]))
     params = stack_params(g.params)

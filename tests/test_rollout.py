@@ -106,7 +106,7 @@ def test_early_exit_and_tiling_match_the_full_horizon_scan():
 
     cfgs = [_cfg(**{"robot.name": r, "seed": s, "sim.horizon": 24.0,
                     "world.start": [17.0, 0.0]}) for r in ("r0", "r2") for s in (0, 1)]
-    g = engine.build_group(engine.validated_jobs(cfgs))
+    g = engine.Engine().build_group(engine.validated_jobs(cfgs))
     params = stack_params(g.params)
     fast, _ = batch_rollout(g.static)(g.worlds, g.tables, params)
     full, _ = batch_rollout(dataclasses.replace(g.static, early_exit=False))(

@@ -10,6 +10,7 @@ import jax
 import numpy as np
 import pytest
 
+from calm_jax.cli import study as cli_study
 from calm_jax.config import schema
 from calm_jax.core import tree
 from calm_jax.run import engine, study
@@ -120,7 +121,7 @@ def test_a_study_where_no_world_can_be_built_exits_1_with_the_reasons(monkeypatc
     monkeypatch.setattr(study, "random_cluttered_world", never)
     cfg = schema.replace(BASE, study=dataclasses.replace(SC, out=str(tmp_path), figure=False))
     with pytest.raises(SystemExit) as e:
-        study.study_app(cfg)
+        cli_study.study_app(cfg)
     assert e.value.code == 1
     err = capsys.readouterr().err
     assert "worlds could not be built" in err and "no layout for seed" in err

@@ -75,23 +75,23 @@ def test_optuna_sweep_runs_each_batch_of_trials_in_one_compilation(tmp_path):
     assert f"Best value: {min(values)}" in p.stdout
 
 
-def test_a_compiled_wider_window_is_reused_with_identical_metrics(monkeypatch):
+def test_a_compiled_wider_window_is_reused_with_identical_metrics():
     """A sweeper's next batch may need a smaller active-cell window than one already compiled
     (e.g. a smaller eps): it reuses that program (a wider window only adds masked cells) and
     gets the metrics of its own program, bit for bit."""
     from calm_jax.config.lower import static_for, window_for
     from calm_jax.run import engine
 
-    monkeypatch.setattr(engine, "_COMPILED", {})
+    eng = engine.Engine()
     narrow = schema.replace(schema.Config(), **{"sim.horizon": 0.2, "robot.name": "r2"})
     wide = schema.replace(narrow, **{"perception.sigma_max": 0.3})
     assert window_for([narrow], 0.5) < window_for([wide], 0.5)
-    own = engine.run_configs([narrow])[0].metrics
-    engine.run_configs([wide])
+    own = engine.run_configs([narrow])[0].metrics  # (a fresh engine: its own program)
+    eng.run_configs([wide])
     n = engine.compile_count()
-    again = engine.run_configs([narrow])[0].metrics
+    again = eng.run_configs([narrow])[0].metrics
     assert engine.compile_count() == n  # no new compilation
-    wider = [s for s in engine._COMPILED if s.window == window_for([wide], 0.5)]
+    wider = [s for s in eng.compiled if s.window == window_for([wide], 0.5)]
     assert wider and static_for(narrow, window_for([narrow], 0.5)) not in wider
     assert again == own
 

@@ -15,10 +15,11 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from calm_jax.cli import study
 from calm_jax.config import schema
 from calm_jax.dynamics import make_dynamics
 from calm_jax.io import files
-from calm_jax.run import engine, handoff, report, runtime, study
+from calm_jax.run import engine, handoff, report, runtime
 
 log = logging.getLogger("calm_jax")
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import itertools
 from pathlib import Path
 
 import jax
@@ -94,5 +95,54 @@ def fig_traces(panels: dict[str, dict[str, tuple]], ylabel: str, path, title: st
         ax.legend(fontsize=8)
     if title:
         fig.suptitle(title)
+    fig.tight_layout()
+    return save(fig, path)
+
+
+def fig_study(rows: list[dict], path) -> Path:
+    """Distributions of c_eff, time to goal and min true h per robot, and the goal rate
+    against the world's narrowest opening."""
+    robots = list(dict.fromkeys(r["robot"] for r in rows))
+    fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
+    panels = (("c_eff", "c_eff [m]"), ("t_goal", "time to goal [s] (reached runs)"),
+              ("min_true_h", "min true h [m]"))
+    for ax, (key, label) in zip(axes[:3], panels, strict=True):
+        vals = {rb: np.array([r[key] for r in rows if r["robot"] == rb and r[key] is not None],
+                             float) for rb in robots}
+        allv = np.concatenate([v for v in vals.values()] + [np.zeros(0)])
+        allv = allv[np.isfinite(allv)]
+        bins = np.linspace(allv.min(), allv.max() + 1e-9, 31) if len(allv) else 10
+        for rb, v in vals.items():
+            v = v[np.isfinite(v)]
+            ax.hist(v, bins=bins, histtype="step", lw=1.5, color=ROBOT_COLORS.get(rb, "k"),
+                    label=f"{rb.upper()} (n={len(v)})")
+        if key == "min_true_h":
+            ax.axvline(0.0, color="r", lw=0.8, ls="--")
+        ax.set_xlabel(label)
+        ax.set_ylabel("runs")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    ax = axes[3]
+    w = np.array([np.nan if r["narrowest_opening"] is None else r["narrowest_opening"]
+                  for r in rows], float)
+    finite = np.isfinite(w)
+    if np.any(finite):
+        edges = np.unique(np.quantile(w[finite], np.linspace(0, 1, 7)))
+        for rb in robots:
+            sel = np.array([r["robot"] == rb and r["reached_goal"] is not None for r in rows])
+            reached = np.array([bool(r["reached_goal"]) for r in rows])
+            xs, ys = [], []
+            for a, b in itertools.pairwise(edges):
+                m = sel & finite & (w >= a) & (w <= b)
+                if np.any(m):
+                    xs.append(0.5 * (a + b))
+                    ys.append(reached[m].mean())
+            ax.plot(xs, ys, "o-", color=ROBOT_COLORS.get(rb, "k"), label=rb.upper())
+    ax.set_xlabel("narrowest opening on the route [m]")
+    ax.set_ylabel("goal rate")
+    ax.set_ylim(-0.05, 1.05)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.suptitle(f"seed study: {len(rows)} runs")
     fig.tight_layout()
     return save(fig, path)

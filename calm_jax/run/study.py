@@ -1,8 +1,6 @@
 """Seed studies: robots x random cluttered worlds x noise seeds, thousands of runs in chunks.
 
-Run (a Hydra app over ``conf/``; ``+study=seeds`` is added when no study is named)::
-
-    python -m calm_jax.run.study study.n=10000 study.robots=[r0,r1,r2] study.out=results/seeds
+Its command line is ``calm-jax-study`` (:mod:`calm_jax.cli.study`).
 
 Runs are enumerated world-major (world i = seed ``study.world_seed + i`` of
 :func:`calm_jax.worlds.world.random_cluttered_world`), then noise seed (``study.seed + i *
@@ -10,12 +8,11 @@ seeds_per_world + s``, shared by the robots: common random numbers), then robot;
 ``study.n`` of them run. Worlds are processed in chunks of ``study.chunk_worlds``: build the
 chunk's worlds (host, planner included) and their Lipschitz tables (one jitted ``lax.map`` of
 :func:`calm_jax.model.lipschitz.build_tables` over the stacked worlds, ``study.table_batch`` worlds
-per vmap), run all the chunk's runs as ONE call of :func:`calm_jax.sim.rollout.batch_rollout`
+per vmap), run all the chunk's runs as ONE call through :meth:`calm_jax.run.engine.Engine.run_batch`
 (every chunk has the same shapes, so it compiles once), keep the per-run metrics
 (:func:`calm_jax.run.report.run_metrics`) and drop the tables. Memory is therefore bounded by one
-chunk: ``chunk_worlds * nx * ny * K * 3 * n_pairs`` floats of tables (16 worlds x 11.5 MB at the
-default n_pairs = 16 of ``conf/study/seeds.yaml``) plus the rollout of ``chunk_worlds *
-seeds_per_world * len(robots)`` runs.
+chunk: ``chunk_worlds * nx * ny * K * 3 * n_pairs`` floats of tables plus the rollout of
+``chunk_worlds * seeds_per_world * len(robots)`` runs.
 
 Outputs (atomic): ``runs.csv`` (one row per run), ``summary.json`` (per robot: goal and
 collision rates with Wilson 95% intervals, means with 95% intervals of every metric, timing and
@@ -30,32 +27,28 @@ import csv
 import dataclasses
 import functools
 import io
-import itertools
 import math
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 
-import hydra
 import jax
 import jax.numpy as jnp
 import numpy as np
-from hydra.core.hydra_config import HydraConfig
 
 from calm_jax.config import schema
 from calm_jax.config.lower import run_params, static_for, window_for
 from calm_jax.config.validate import validate
 from calm_jax.core import tree
 from calm_jax.core.constants import ROBOT_NAMES
-from calm_jax.core.sharding import stack_params
 from calm_jax.dynamics import SINGLE_INTEGRATOR, Dynamics
-from calm_jax.io.files import check_output_dir, write_atomic, write_json
+from calm_jax.io import plots
+from calm_jax.io.files import write_atomic, write_json
 from calm_jax.model.lipschitz import LipschitzTables, build_tables
 from calm_jax.run import report, runtime
+from calm_jax.run.engine import Engine, compile_count
 from calm_jax.run.intervals import wilson_interval
 from calm_jax.run.runtime import peak_rss_mib
-from calm_jax.sim.rollout import TRACES, batch_rollout
 from calm_jax.worlds.world import (
     World,
     narrowest_opening,
@@ -149,8 +142,94 @@ def _fmt_s(s: float) -> str:
         f"{s // 60}m{s % 60:02d}s"
 
 
+def _progress_line(done: int, total: int, el: float, t: dict) -> str:
+    rate = done / el
+    return (f"study: runs {done}/{total} ({100 * done / total:.1f}%), {rate:.1f} runs/s, "
+            f"ETA {_fmt_s((total - done) / rate)} [worlds {t['worlds_s']:.0f} s, tables "
+            f"{t['tables_s']:.0f} s, rollouts {t['rollouts_s']:.0f} s; "
+            f"peak RSS {peak_rss_mib():.0f} MiB]")
+
+
+@dataclasses.dataclass
+class _Plan:
+    """What every chunk of a study shares: the robots' validated configs, the runs, the static
+    signature and the chunk sizes."""
+
+    sc: schema.StudyConf
+    base: schema.Config
+    robot_cfgs: dict[str, schema.Config]
+    runs: list[Run]
+    static: object
+    chunk_worlds: int
+
+    @property
+    def n_worlds(self) -> int:
+        return self.runs[-1].world + 1
+
+    @property
+    def chunk_runs(self) -> int:
+        return self.chunk_worlds * self.sc.seeds_per_world * len(self.sc.robots)
+
+
+def _plan(cfg: schema.Config, sc: schema.StudyConf) -> _Plan:
+    base = schema.replace(cfg, **{"world.name": "random", "world.table_seed": sc.world_seed,
+                                  "study": None})
+    robot_cfgs = {r: validate(schema.replace(base, **{"robot.name": r})) for r in sc.robots}
+    runs = study_runs(sc)
+    static = static_for(base, window_for(list(robot_cfgs.values()), base.world.cell))
+    return _Plan(sc, base, robot_cfgs, runs, static, min(sc.chunk_worlds, runs[-1].world + 1))
+
+
+def _chunk_worlds(plan: _Plan, ids: list[int]) -> tuple[dict, dict, dict]:
+    """The random worlds of a chunk: -> ({world index: World}, {index: narrowest opening},
+    {world seed: why no world was built})."""
+    sc = plan.sc
+    worlds, narrow, failed = {}, {}, {}
+    for i in ids:
+        try:
+            w = random_cluttered_world(sc.world_seed + i, min_opening=sc.min_opening,
+                                       n_obstacles=sc.n_obstacles)
+            worlds[i], narrow[i] = w, narrowest_opening(w)
+        except ValueError as e:  # no valid world for this seed: its runs are reported
+            failed[sc.world_seed + i] = str(e)
+    return worlds, narrow, failed
+
+
+def _chunk_metrics(engine: Engine, plan: _Plan, worlds: dict, live: list[Run],
+                   timing: dict) -> dict[Run, dict]:
+    """Tables of the chunk's worlds (one batched build; the stack padded to the chunk size:
+    same shapes, no recompile) and its live runs through the engine; -> metrics per run."""
+    sc, wc = plan.sc, plan.base.world
+    t0 = time.perf_counter()
+    order = list(worlds)
+    slot = {i: k for k, i in enumerate(order)}
+    pad = plan.chunk_worlds - len(order)
+    stacked = tree.stack([worlds[i] for i in order] + [worlds[order[-1]]] * pad)
+    seeds = [sc.world_seed + i for i in order] + [sc.world_seed + order[-1]] * pad
+    tables = jax.block_until_ready(build_tables_batched(
+        seeds, stacked, wc.cell, wc.n_pairs, certified=wc.certified,
+        n_global_pairs=sc.n_global_pairs, batch=sc.table_batch, dyn=plan.static.dynamics))
+    t1 = time.perf_counter()
+    timing["tables_s"] += t1 - t0
+    params = [run_params(plan.robot_cfgs[r.robot], r.noise_seed, slot[r.world]) for r in live]
+    rows, _ = engine.run_batch(stacked, tables, params, plan.static, chunk=plan.chunk_runs)
+    timing["rollouts_s"] += time.perf_counter() - t1
+    return dict(zip(live, rows, strict=True))
+
+
+def _row(r: Run, narrow: dict, metrics: dict | None) -> dict:
+    """runs.csv's row of one run (its metrics None when its world failed)."""
+    row = {"world_seed": r.world_seed, "robot": r.robot, "noise_seed": r.noise_seed,
+           "narrowest_opening": narrow.get(r.world)}
+    keys = report.METRIC_KEYS + EXTRA_COLUMNS
+    if metrics is None:
+        return row | {k: None for k in keys} | {"status": ["world_failed"]}
+    return row | {k: metrics[k] for k in keys}
+
+
 def run_study(cfg: schema.Config, sc: schema.StudyConf | None = None, *,
-              progress: Callable[[str], None] | None = None) -> dict:
+              progress: Callable[[str], None] | None = None,
+              engine: Engine | None = None) -> dict:
     """Run a seed study; -> {"rows": [per-run dict with COLUMNS], "summary": dict}.
 
     ``cfg`` is the base config (perception, supervisor, sim, robot gains, world cell / n_pairs /
@@ -161,86 +240,34 @@ def run_study(cfg: schema.Config, sc: schema.StudyConf | None = None, *,
     if sc is None:
         raise schema.ConfigError(["study = None: no study configured (use +study=seeds)"])
     _check_study(sc)
+    engine = engine or Engine()
     t_start = time.perf_counter()
-    base = schema.replace(cfg, **{"world.name": "random", "world.table_seed": sc.world_seed,
-                             "study": None})
-    robot_cfgs = {r: validate(schema.replace(base, **{"robot.name": r})) for r in sc.robots}
-    runs = study_runs(sc)
-    n_worlds = runs[-1].world + 1
-    wc = base.world
-    static = static_for(base, window_for(list(robot_cfgs.values()), wc.cell))
-    fn = batch_rollout(static)
-    per_world = sc.seeds_per_world * len(sc.robots)
-    chunk_worlds = min(sc.chunk_worlds, n_worlds)
-    chunk_runs = chunk_worlds * per_world
-    world_kw = dict(min_opening=sc.min_opening, n_obstacles=sc.n_obstacles)
-    say(f"study: {len(runs)} runs = {n_worlds} random worlds x {sc.seeds_per_world} seeds x "
-        f"{len(sc.robots)} robots ({', '.join(sc.robots)}), horizon {base.sim.horizon} s, "
-        f"{chunk_worlds} worlds ({chunk_runs} runs) per chunk, n_pairs {wc.n_pairs}")
+    plan = _plan(cfg, sc)
+    say(f"study: {len(plan.runs)} runs = {plan.n_worlds} random worlds x {sc.seeds_per_world} "
+        f"seeds x {len(sc.robots)} robots ({', '.join(sc.robots)}), horizon "
+        f"{plan.base.sim.horizon} s, {plan.chunk_worlds} worlds ({plan.chunk_runs} runs) per "
+        f"chunk, n_pairs {plan.base.world.n_pairs}")
     rows: list[dict] = []
-    failed_reasons: dict[int, str] = {}  # world seed -> why no world was built
-    t_worlds = t_tables = t_roll = 0.0
-    done = 0
+    failed: dict[int, str] = {}  # world seed -> why no world was built
+    timing = {"worlds_s": 0.0, "tables_s": 0.0, "rollouts_s": 0.0}
     t_loop = time.perf_counter()
-    for c0 in range(0, n_worlds, chunk_worlds):
-        ids = list(range(c0, min(c0 + chunk_worlds, n_worlds)))
+    for c0 in range(0, plan.n_worlds, plan.chunk_worlds):
+        ids = list(range(c0, min(c0 + plan.chunk_worlds, plan.n_worlds)))
         t0 = time.perf_counter()
-        worlds, narrow = {}, {}
-        for i in ids:
-            try:
-                w = random_cluttered_world(sc.world_seed + i, **world_kw)
-                worlds[i], narrow[i] = w, narrowest_opening(w)
-            except ValueError as e:  # no valid world for this seed: its runs are reported
-                failed_reasons[sc.world_seed + i] = str(e)
-        t1 = time.perf_counter()
-        t_worlds += t1 - t0
-        chunk = [r for r in runs if r.world in ids]
+        worlds, narrow, why = _chunk_worlds(plan, ids)
+        failed |= why
+        timing["worlds_s"] += time.perf_counter() - t0
+        chunk = [r for r in plan.runs if r.world in ids]
         live = [r for r in chunk if r.world in worlds]
-        if live:
-            order = list(worlds)
-            slot = {i: k for k, i in enumerate(order)}
-            stack = [worlds[i] for i in order]
-            seeds = [sc.world_seed + i for i in order]
-            stack += [stack[-1]] * (chunk_worlds - len(stack))  # same shapes: no recompile
-            seeds += [seeds[-1]] * (chunk_worlds - len(seeds))
-            stacked = tree.stack(stack)
-            tables = jax.block_until_ready(build_tables_batched(
-                seeds, stacked, wc.cell, wc.n_pairs, certified=wc.certified,
-                n_global_pairs=sc.n_global_pairs, batch=sc.table_batch, dyn=static.dynamics))
-            t2 = time.perf_counter()
-            t_tables += t2 - t1
-            params = [run_params(robot_cfgs[r.robot], r.noise_seed, slot[r.world])
-                      for r in live]
-            params += [params[-1]] * (chunk_runs - len(params))
-            m, _ = fn(stacked, tables, stack_params(params))
-            m = jax.device_get(m)
-            del tables, stacked
-            t_roll += time.perf_counter() - t2
-        metrics = {}
-        for k, r in enumerate(live):
-            metrics[r] = report.run_metrics(m, k)
-        for r in chunk:
-            row = {"world_seed": r.world_seed, "robot": r.robot, "noise_seed": r.noise_seed,
-                   "narrowest_opening": narrow.get(r.world)}
-            if r in metrics:
-                row.update({k: metrics[r][k] for k in report.METRIC_KEYS + EXTRA_COLUMNS})
-            else:
-                row.update({k: None for k in report.METRIC_KEYS + EXTRA_COLUMNS})
-                row["status"] = ["world_failed"]
-            rows.append(row)
-        done += len(chunk)
-        el = time.perf_counter() - t_loop
-        rate = done / el
-        say(f"study: runs {done}/{len(runs)} ({100 * done / len(runs):.1f}%), "
-            f"{rate:.1f} runs/s, ETA {_fmt_s((len(runs) - done) / rate)} "
-            f"[worlds {t_worlds:.0f} s, tables {t_tables:.0f} s, rollouts {t_roll:.0f} s; "
-            f"peak RSS {peak_rss_mib():.0f} MiB]")
+        metrics = _chunk_metrics(engine, plan, worlds, live, timing) if live else {}
+        rows += [_row(r, narrow, metrics.get(r)) for r in chunk]
+        say(_progress_line(len(rows), len(plan.runs), time.perf_counter() - t_loop, timing))
     wall = time.perf_counter() - t_start
-    timing = {"wall_s": wall, "worlds_s": t_worlds, "tables_s": t_tables, "rollouts_s": t_roll,
-              "runs_per_s": len(runs) / wall, "peak_rss_mib": peak_rss_mib(),
-              "compiles": TRACES["batch_rollout"], "backend": jax.default_backend()}
-    summary = summarize(rows, sc, base, timing)
-    summary["failed_reasons"] = {str(k): v for k, v in list(failed_reasons.items())[:10]}
+    timing = {"wall_s": wall} | timing | {
+        "runs_per_s": len(plan.runs) / wall, "peak_rss_mib": peak_rss_mib(),
+        "compiles": compile_count(), "backend": jax.default_backend()}
+    summary = summarize(rows, sc, plan.base, timing)
+    summary["failed_reasons"] = {str(k): v for k, v in list(failed.items())[:10]}
     return {"rows": rows, "summary": summary}
 
 
@@ -302,109 +329,5 @@ def write_study(result: dict, out: str | Path, *, figure: bool = True) -> dict[s
     paths = {"csv": write_atomic(out / CSV_FILE, buf.getvalue().encode()),
              "summary": write_json(out / SUMMARY_FILE, result["summary"])}
     if figure:
-        paths["figure"] = fig_study(result["rows"], out / FIGURE_FILE)
+        paths["figure"] = plots.fig_study(result["rows"], out / FIGURE_FILE)
     return paths
-
-
-def fig_study(rows: list[dict], path) -> Path:
-    """Distributions of c_eff, time to goal and min true h per robot, and the goal rate
-    against the world's narrowest opening."""
-    import matplotlib.pyplot as plt
-
-    from calm_jax.io.plots import ROBOT_COLORS, save
-
-    robots = list(dict.fromkeys(r["robot"] for r in rows))
-    fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
-    panels = (("c_eff", "c_eff [m]"), ("t_goal", "time to goal [s] (reached runs)"),
-              ("min_true_h", "min true h [m]"))
-    for ax, (key, label) in zip(axes[:3], panels, strict=True):
-        vals = {rb: np.array([r[key] for r in rows if r["robot"] == rb and r[key] is not None],
-                             float) for rb in robots}
-        allv = np.concatenate([v for v in vals.values()] + [np.zeros(0)])
-        allv = allv[np.isfinite(allv)]
-        bins = np.linspace(allv.min(), allv.max() + 1e-9, 31) if len(allv) else 10
-        for rb, v in vals.items():
-            v = v[np.isfinite(v)]
-            ax.hist(v, bins=bins, histtype="step", lw=1.5, color=ROBOT_COLORS.get(rb, "k"),
-                    label=f"{rb.upper()} (n={len(v)})")
-        if key == "min_true_h":
-            ax.axvline(0.0, color="r", lw=0.8, ls="--")
-        ax.set_xlabel(label)
-        ax.set_ylabel("runs")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    ax = axes[3]
-    w = np.array([np.nan if r["narrowest_opening"] is None else r["narrowest_opening"]
-                  for r in rows], float)
-    finite = np.isfinite(w)
-    if np.any(finite):
-        edges = np.unique(np.quantile(w[finite], np.linspace(0, 1, 7)))
-        for rb in robots:
-            sel = np.array([r["robot"] == rb and r["reached_goal"] is not None for r in rows])
-            reached = np.array([bool(r["reached_goal"]) for r in rows])
-            xs, ys = [], []
-            for a, b in itertools.pairwise(edges):
-                m = sel & finite & (w >= a) & (w <= b)
-                if np.any(m):
-                    xs.append(0.5 * (a + b))
-                    ys.append(reached[m].mean())
-            ax.plot(xs, ys, "o-", color=ROBOT_COLORS.get(rb, "k"), label=rb.upper())
-    ax.set_xlabel("narrowest opening on the route [m]")
-    ax.set_ylabel("goal rate")
-    ax.set_ylim(-0.05, 1.05)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.suptitle(f"seed study: {len(rows)} runs")
-    fig.tight_layout()
-    return save(fig, path)
-
-
-def study_app(cfg) -> None:
-    """The Hydra task of a study (``calm-jax +study=seeds`` or ``calm-jax-study``): run it,
-    write its files, print its summary; config errors exit 2, a study with no run exits 1."""
-    c = schema.to_config(cfg)
-    out = check_output_dir(c.study.out if c.study is not None and c.study.out else
-                           HydraConfig.get().runtime.output_dir, "calm_jax.run.study")
-    try:
-        result = run_study(c)
-    except schema.ConfigError as e:
-        for p in e.problems:
-            print(f"calm_jax.run.study: config error: {p}", file=sys.stderr)
-        sys.exit(2)
-    paths = write_study(result, out, figure=c.study.figure)
-    s = result["summary"]
-    for robot, e in s["robots"].items():
-        g, col, cert = e["reached_goal"], e["collided"], e["certified"]
-        ce = e["metrics"].get("c_eff", {})
-        print(f"{robot}: {e['runs']} runs, goal {g['count']} ({100 * (g['rate'] or 0):.1f}%, "
-              f"95% {g['wilson95']}), collisions {col['count']}, certified {cert['count']} "
-              f"(95% {cert['wilson95']}; collided while certified: "
-              f"{e['certified_and_collided']['count']}), c_eff mean {ce.get('mean')}",
-              file=sys.stderr)
-    t = s["timing"]
-    print(f"wall {t['wall_s']:.1f} s, {t['runs_per_s']:.1f} runs/s, peak RSS "
-          f"{t['peak_rss_mib']:.0f} MiB; wrote {', '.join(str(p) for p in paths.values())}",
-          file=sys.stderr)
-    if s["failed_worlds"]:
-        first = "; ".join(f"world {k}: {v}" for k, v in list(s["failed_reasons"].items())[:3])
-        print(f"calm_jax.run.study: {len(s['failed_worlds'])} of {s['worlds']} worlds could not be "
-              f"built (their runs are 'world_failed' in runs.csv); first reasons: {first}",
-              file=sys.stderr)
-    if all(e["runs"] == 0 for e in s["robots"].values()):
-        print("calm_jax.run.study: error: no run could run (every world failed)", file=sys.stderr)
-        sys.exit(1)
-
-
-def main(argv: list[str] | None = None) -> None:
-    """``calm-jax-study [hydra overrides]``: ``+study=seeds`` unless a study is named."""
-    argv = sys.argv[1:] if argv is None else argv
-    if not any(a.lstrip("+").startswith("study=") for a in argv):
-        argv = ["+study=seeds", *argv]
-    sys.argv = [sys.argv[0], *argv]
-    schema.register_configs()
-    runtime.setup_process()
-    hydra.main(version_base="1.3", config_path=schema.CONF_DIR, config_name="config")(study_app)()
-
-
-if __name__ == "__main__":
-    main()

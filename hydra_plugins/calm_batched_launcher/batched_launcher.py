@@ -133,6 +133,7 @@ class BatchedLauncher(Launcher):
         self.task_function: TaskFunction | None = None
         self.hydra_context: HydraContext | None = None
         self._rows: dict[int, dict] = {}  # summary rows of every batch launched so far
+        self._engine = None  # calm_jax.run.engine.Engine, shared by this launcher's batches
 
     def setup(
         self,
@@ -313,8 +314,10 @@ class BatchedLauncher(Launcher):
         from calm_jax.run import runtime
 
         progress = runtime.default_progress if self.progress else None
+        if self._engine is None:  # one engine for every batch (a sweeper's trials): a later,
+            self._engine = engine.Engine()  # smaller batch reuses a compiled size
         try:
-            results = engine.run_configs([j.task_config for j in calm], progress=progress)
+            results = self._engine.run_configs([j.task_config for j in calm], progress=progress)
         except Exception:  # a library failure: let every task function run its own job
             log.exception("batched precompute failed; running the jobs one by one")
             return
