@@ -18,8 +18,8 @@ _EXPORTS = {
     "RunParams": "calm_jax.sim.params", "Static": "calm_jax.sim.params",
     "batch_rollout": "calm_jax.sim.rollout", "rollout": "calm_jax.sim.rollout",
     "run_configs": "calm_jax.run.engine",
-    "World": "calm_jax.worlds.world", "cluttered_world": "calm_jax.worlds.world",
-    "gap_world": "calm_jax.worlds.world", "make_world": "calm_jax.worlds.world",
+    "World": "calm_jax.worlds.world", "cluttered_world": "calm_jax.worlds.builders",
+    "gap_world": "calm_jax.worlds.builders", "make_world": "calm_jax.worlds.builders",
     "Dynamics": "calm_jax.dynamics", "SingleIntegrator": "calm_jax.dynamics",
     "Unicycle": "calm_jax.dynamics", "DoubleIntegrator": "calm_jax.dynamics",
 }

@@ -6,7 +6,7 @@ import pytest
 
 from calm_jax.core.constants import D_ROBOT
 from calm_jax.model.clearance import effective_clearance, min_opening
-from calm_jax.worlds.world import GAP_WIDTHS
+from calm_jax.worlds.builders import GAP_WIDTHS
 
 
 @pytest.mark.parametrize("w", GAP_WIDTHS)

@@ -10,6 +10,15 @@ from hypothesis import strategies as st
 
 from calm_jax.config import schema
 from calm_jax.config.validate import validate
+from calm_jax.worlds.builders import (
+    CLUTTERED_OPENINGS,
+    GAP_WIDTHS,
+    WORLD_BUILDERS,
+    cluttered_world,
+    gap_world,
+    make_world,
+    random_cluttered_world,
+)
 from calm_jax.worlds.planner import (
     N_ROUTE,
     PLAN_CLEARANCE,
@@ -18,18 +27,7 @@ from calm_jax.worlds.planner import (
     segment_clearance,
 )
 from calm_jax.worlds.polyline import point_polyline_distance
-from calm_jax.worlds.world import (
-    CLUTTERED_OPENINGS,
-    D_ROBOT,
-    GAP_WIDTHS,
-    WORLD_BUILDERS,
-    cluttered_world,
-    gap_world,
-    make_world,
-    narrowest_opening,
-    random_cluttered_world,
-    route_openings,
-)
+from calm_jax.worlds.world import D_ROBOT, narrowest_opening, route_openings
 
 
 def _dense_min_h(route, centers, radii, step=0.01):

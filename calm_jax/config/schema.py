@@ -75,7 +75,7 @@ _THRESHOLD = (("closed", -1e3, 1e3),
 class WorldConf:
     """Which world and how its Lipschitz tables are built."""
 
-    name: str = checked("gap", ("one_of", Ref("calm_jax.worlds.world", "WORLD_BUILDERS")))
+    name: str = checked("gap", ("one_of", Ref("calm_jax.worlds.builders", "WORLD_BUILDERS")))
     obstacle_radius: float = checked(  # gap world: radius of the circles forming each opening [m]
         1.0, ("closed", 1e-3, 100), "must be finite and in [0.001, 100] m")
     spacing: float = checked(  # gap world: distance between successive openings [m]

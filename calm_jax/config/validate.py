@@ -23,7 +23,8 @@ from calm_jax.config.lower import half_width
 from calm_jax.config.schema import TINY, Config, ConfigError, Ref, level_speeds
 from calm_jax.dynamics import DYNAMICS, make_dynamics, parameters
 from calm_jax.model.lipschitz import grid_shape, window_size
-from calm_jax.worlds.world import World, build_world, geometry_problems
+from calm_jax.worlds.builders import build_world
+from calm_jax.worlds.world import World, geometry_problems
 
 # -- predicates: false where they raise (huge ints, odd types), so a hostile value is a problem,
 #    never a traceback

@@ -182,6 +182,43 @@ def _check_route(route, c, rb, floor, n_route):
     return min_clr, ""
 
 
+def _endpoint_problem(start, goal, h_start, h_goal):
+    """Why no route can join start and goal (2,): the start, else the goal, lies inside a
+    barrier (its clearance h_start, h_goal <= 0); "" when neither does."""
+    if h_start <= 0:
+        return f"start {start.tolist()} is inside a barrier (clearance {h_start:.3f})"
+    if h_goal <= 0:
+        return f"goal {goal.tolist()} is inside a barrier (clearance {h_goal:.3f})"
+    return ""
+
+
+def _grid_path(start, goal, h_start, h_goal, c, rb, lo, hi, *, cell, clearance,
+               preferred_clearance, clearance_weight, margin):
+    """Steps 1-2 of :func:`plan_route`: the clearance grid, its free nodes (clearance >=
+    ``clearance``), the step weights 1 + clearance_weight * clip(1 - clr / preferred_clearance,
+    0, 1)^2, start and goal (clearances h_start, h_goal) joined to it and the cheapest path.
+    -> (path (N, 2) start .. goal, its clearances (N,), "") or (None, None, why it fails)."""
+    nx, ny, pts, clr = _clearance_grid(c, rb, lo, hi, cell, margin,
+                                       cap=max(preferred_clearance, clearance) + cell)
+    free = clr >= clearance
+    w = 1.0 + clearance_weight * np.clip(1.0 - clr / preferred_clearance, 0.0, 1.0) ** 2
+    graph = _grid_graph(nx, ny, free, w, cell)
+    free_idx = np.flatnonzero(free)
+    if len(free_idx) == 0:
+        return None, None, "no free grid cell (the workspace is blocked)"
+    s = _connect(start, h_start, pts, free_idx, c, rb, clearance)
+    g = _connect(goal, h_goal, pts, free_idx, c, rb, clearance)
+    if s is None or g is None:
+        return None, None, (f"the {'start' if s is None else 'goal'} cannot be joined to the "
+                            "free space")
+    chain = _shortest_path(graph, s, g)
+    if chain is None:
+        return None, None, "no collision-free route from start to goal"
+    path = np.concatenate([start[None], pts[chain], goal[None]])
+    pclr = np.concatenate([[h_start], clr[chain], [h_goal]])
+    return path, pclr, ""
+
+
 def plan_route(centers, radii, lo, hi, start, goal, *, mask=None, n_route: int = N_ROUTE,
                cell: float = PLAN_CELL, clearance: float = PLAN_CLEARANCE,
                preferred_clearance: float = PLAN_PREFERRED_CLEARANCE,
@@ -221,33 +258,18 @@ def plan_route(centers, radii, lo, hi, start, goal, *, mask=None, n_route: int =
         return Plan(straight, False, 2, polyline_length(straight), float("nan"), msg)
 
     h_start, h_goal = float(_point_clearance(start, c, rb)), float(_point_clearance(goal, c, rb))
-    if h_start <= 0:
-        return fail(f"start {start.tolist()} is inside a barrier (clearance {h_start:.3f})")
-    if h_goal <= 0:
-        return fail(f"goal {goal.tolist()} is inside a barrier (clearance {h_goal:.3f})")
+    if problem := _endpoint_problem(start, goal, h_start, h_goal):
+        return fail(problem)
     floor = min(clearance, h_start, h_goal)  # the clearance every segment must keep
     h_straight = float(segment_clearance(start, goal, c, rb))
     if h_straight >= preferred_clearance:  # 0.
         return Plan(straight, True, 2, polyline_length(straight), h_straight)
 
-    nx, ny, pts, clr = _clearance_grid(c, rb, lo, hi, cell, margin,  # 1.
-                                       cap=max(preferred_clearance, clearance) + cell)
-    free = clr >= clearance
-    w = 1.0 + clearance_weight * np.clip(1.0 - clr / preferred_clearance, 0.0, 1.0) ** 2
-    graph = _grid_graph(nx, ny, free, w, cell)  # 2.
-    free_idx = np.flatnonzero(free)
-    if len(free_idx) == 0:
-        return fail("no free grid cell (the workspace is blocked)")
-    s = _connect(start, h_start, pts, free_idx, c, rb, clearance)
-    g = _connect(goal, h_goal, pts, free_idx, c, rb, clearance)
-    if s is None or g is None:
-        return fail(f"the {'start' if s is None else 'goal'} cannot be joined to the free space")
-    chain = _shortest_path(graph, s, g)
-    if chain is None:
-        return fail("no collision-free route from start to goal")
-    path = np.concatenate([start[None], pts[chain], goal[None]])
-    pclr = np.concatenate([[h_start], clr[chain], [h_goal]])
-
+    path, pclr, problem = _grid_path(  # 1.-2.
+        start, goal, h_start, h_goal, c, rb, lo, hi, cell=cell, clearance=clearance,
+        preferred_clearance=preferred_clearance, clearance_weight=clearance_weight, margin=margin)
+    if problem:
+        return fail(problem)
     route = _shortcut(path, pclr, c, rb, preferred_clearance, floor)  # 3.
     for _ in range(2):  # 4.
         route = _cut_corners_once(route, c, rb, preferred_clearance, floor, n_route)
