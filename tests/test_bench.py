@@ -1,6 +1,7 @@
 """calm-jax-bench: the command runs end to end and writes every figure it prints."""
 
 import json
+import math
 import os
 
 import jax
@@ -8,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from calm_jax.cli import bench as bench_cli
 from calm_jax.model.filter.qp import safety_filter
 from calm_jax.run import bench, profiling
 
@@ -15,9 +17,9 @@ from calm_jax.run import bench, profiling
 def test_bench_writes_json(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # main() may extend it
     out = tmp_path / "bench.json"
-    bench.main(["--batches", "2", "--robots", "r0", "--steps", "4", "--filter-k",
-                str(bench.PAD_BASE + 1), "--filter-batch", "8", "--repeats", "1", "--profile",
-                "--json", str(out)])
+    bench_cli.main(["--batches", "2", "--robots", "r0", "--steps", "4", "--filter-k",
+                    str(bench.PAD_BASE + 1), "--filter-batch", "8", "--repeats", "1", "--profile",
+                    "--obstacles", "--json", str(out)])
     data = json.loads(out.read_text())
     (row,) = data["rollout"]
     assert row["batch"] == 2 and row["steps"] == 4 and row["robot_steps_per_s"] > 0
@@ -38,9 +40,25 @@ def test_bench_writes_json(tmp_path, capsys, monkeypatch):
         # one compile per shape: the padded set is the K-row set's program
         assert f"{name}_compile_s" in f and f"base_{name}_compile_s" in f
         assert f"padded_{name}_compile_s" not in f
+    (o,) = data["obstacles"]  # the filter alone on obstacle instances, its own program
+    assert o["K"] == bench.PAD_BASE + 1 and o["batch"] == 8 and o["compile_s"] > 0
+    assert o["call_ms"] > 0 and o["solves_per_s"] == pytest.approx(8 / (o["call_ms"] / 1e3))
+    assert o["mean_rounds"] >= 0 and 0 <= o["feasible_share"] <= 1 and o["dtype"]
     assert data["backend"] and data["jax"] and data["compare"] == []
+    assert data["tables"] == [] and data["machine"]["cpu_count"] == os.cpu_count()
     printed = capsys.readouterr().out
-    assert "M steps/s" in printed and "parts: " in printed
+    assert "M steps/s" in printed and "parts: " in printed and "obstacle instances" in printed
+
+
+def test_obstacle_instances_are_near_or_provably_inert():
+    """At most OBSTACLES_NEAR rows of each instance can be active anywhere in its box: the
+    others' slack lower bound over the box, -sqrt(2) v (1 + b) - c, is positive."""
+    u_nom, G, c, b, v = bench.obstacle_instances(30, 256)
+    assert G.shape == (256, 30, 2) and c.shape == b.shape == (256, 30) and v.shape == (256,)
+    np.testing.assert_allclose(np.linalg.norm(G, axis=-1), 1.0)
+    assert (b >= 0).all() and (v > 0).all()
+    may_bind = (-math.sqrt(2) * v[:, None] * (1 + b) - c) < 0
+    assert may_bind.sum(1).max() <= bench.OBSTACLES_NEAR and may_bind.any(1).mean() > 0.5
 
 
 def test_profile_charges_each_instruction_to_its_innermost_part():

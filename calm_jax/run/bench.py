@@ -5,20 +5,16 @@ caches are cleared: its trace, lowering and XLA compile, cold; the filter alone 
 per shape); run seconds are medians over repeats after ``block_until_ready`` (a call shorter
 than ``MIN_SAMPLE_S`` is repeated back to back within a sample). Peak memory is the process's
 peak resident set size (``--profile`` compiles its rollouts again after every row is timed, so
-it enters no row's figure).
+it enters no row's figure). Each rollout's group is built by the one runner, run.engine.Engine.
+This module measures; the command line is calm_jax.cli.bench.
 """
 
 from __future__ import annotations
 
-import argparse
 import functools
-import itertools
 import math
-import platform
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -26,9 +22,9 @@ import numpy as np
 
 from calm_jax.config import schema
 from calm_jax.core.sharding import per_device, shard_runs, stack_params
-from calm_jax.io.files import check_output_dir, write_json
 from calm_jax.model.filter.qp import safety_filter
-from calm_jax.run import engine, profiling, runtime
+from calm_jax.run import profiling
+from calm_jax.run.engine import Engine
 from calm_jax.run.runtime import peak_rss_mib
 from calm_jax.sim.rollout import batch_rollout
 
@@ -66,12 +62,15 @@ PROFILE_MAX_ROBOT_STEPS = 2**19
 memory, about 6 KB per robot-step (1.3-1.6 GiB for Gap / Cluttered R2 at 1024 x 250)."""
 
 
-def _rollout_program(world: str, robot: str, batch: int, steps: int, dynamics: str):
-    """The batched rollout of one robot variant and dynamics in one world, compiled with
-    whatever JAX has cached; -> ``(compiled, args, n_steps, compile seconds)``."""
+def _rollout_program(world: str, robot: str, batch: int, steps: int, dynamics: str,
+                     eng: Engine | None = None):
+    """The batched rollout of one robot variant and dynamics in one world, its group built by
+    ``eng`` (a fresh :class:`Engine` when None; an engine kept across rows reuses its worlds'
+    tables, which no timing includes) and compiled with whatever JAX has cached; ->
+    ``(compiled, args, n_steps, compile seconds)``."""
     cfg = schema.replace(schema.Config(), **{"world.name": world, "robot.name": robot,
                                    "dynamics.name": dynamics, "sim.horizon": steps * 0.02})
-    g = engine.seed_group(cfg, batch)
+    g = (eng or Engine()).seed_group(cfg, batch)
     args = (g.worlds, g.tables, stack_params(g.params))
     t0 = time.perf_counter()
     compiled = batch_rollout(g.static).lower(*args).compile()
@@ -79,23 +78,26 @@ def _rollout_program(world: str, robot: str, batch: int, steps: int, dynamics: s
 
 
 def bench_rollout(world: str, robot: str, batch: int, steps: int, repeats: int,
-                  dynamics: str = "single_integrator") -> dict:
+                  dynamics: str = "single_integrator", eng: Engine | None = None) -> dict:
     """Robot-steps per second of one robot variant and dynamics in one world at one batch
-    size. Compile seconds are those of ``lower().compile()`` with whatever JAX has cached
-    (:func:`main` clears its caches first)."""
-    compiled, args, n_steps, compile_s = _rollout_program(world, robot, batch, steps, dynamics)
+    size, its group built by ``eng`` (a fresh :class:`Engine` when None). Compile seconds are
+    those of ``lower().compile()`` with whatever JAX has cached
+    (:func:`calm_jax.cli.bench.main` clears its caches before each row)."""
+    compiled, args, n_steps, compile_s = _rollout_program(world, robot, batch, steps, dynamics,
+                                                          eng)
     run_s = _timed(compiled, *args, repeats=repeats)
     return {"world": world, "robot": robot, "dynamics": dynamics, "batch": batch,
             "steps": n_steps, "compile_s": compile_s, "run_s": run_s,
             "robot_steps_per_s": batch * n_steps / run_s, "peak_rss_mib": peak_rss_mib()}
 
 
-def profile_rows(rows: list) -> None:
+def profile_rows(rows: list, eng: Engine | None = None) -> None:
     """Add each row's ``profile`` (:func:`calm_jax.run.profiling.profile` of one call) to the rows
     (from :func:`bench_rollout`) of at most :data:`PROFILE_MAX_ROBOT_STEPS`, printing each.
     Each rollout is compiled again here, after every row is timed, so that no row's peak
     memory includes the profiler's or a held program's. A profile that fails is reported in
-    the row (``profile_error``), not raised."""
+    the row (``profile_error``), not raised. ``eng`` builds the groups (as for
+    :func:`bench_rollout`)."""
     for row in rows:
         name = f"{row['dynamics']} {row['world']} {row['robot']} batch {row['batch']}"
         if row["batch"] * row["steps"] > PROFILE_MAX_ROBOT_STEPS:
@@ -104,17 +106,18 @@ def profile_rows(rows: list) -> None:
             continue
         try:
             compiled, args, _, _ = _rollout_program(row["world"], row["robot"], row["batch"],
-                                                    row["steps"], row["dynamics"])
+                                                    row["steps"], row["dynamics"], eng)
             row["profile"] = profiling.profile(compiled, args)
         except Exception as e:  # (the timed figures are kept whatever the profiler does)
             row["profile_error"] = f"{type(e).__name__}: {e}"
             print(f"{name}: profile failed: {row['profile_error']}")
             continue
         print(f"{name}:")
-        _print_profile(row["profile"])
+        print_profile(row["profile"])
 
 
-def _print_profile(prof: dict, top: int = 6) -> None:
+def print_profile(prof: dict, top: int = 6) -> None:
+    """A profile's parts and its ``top`` costliest kernels (two indented lines)."""
     print("    parts: " + ", ".join(f"{p} {100 * f:.1f}%" for p, f in prof["parts"].items()))
     print("    costliest kernels: " + ", ".join(
         f"{k['name']} ({k['part']}) {100 * k['share']:.1f}%" for k in prof["kernels"][:top]),
@@ -159,6 +162,19 @@ def _solve(u, g, cc, bb=None):  # b = None: the exact half-plane QP (b known to 
     return safety_filter(u, g, cc, 1.0, bb)  # the rollout's default working set
 
 
+def _program(programs: dict, fn, args: tuple, batch: int):
+    """The compiled ``jit(per_device(vmap(fn)))`` of ``args``' shapes: from ``programs`` (a
+    dict, shared across calls, so that each function and shape compiles once) or compiled now;
+    -> ``(program, compile seconds, None if it was in programs)``."""
+    key = (fn, tuple((x.shape, x.dtype) for x in args))
+    if key in programs:
+        return programs[key], None
+    jitted = jax.jit(per_device(jax.vmap(fn), batch, (True,) * len(args)))
+    t0 = time.perf_counter()
+    programs[key] = jitted.lower(*args).compile()
+    return programs[key], time.perf_counter() - t0
+
+
 def bench_filter(k: int, batch: int, repeats: int, programs: dict | None = None) -> dict:
     """Filter solves per second for K constraint rows (b = 0 and b > 0) at one batch size on
     :func:`filter_instances`; for K > PAD_BASE also on :func:`padded_instances` and their
@@ -176,13 +192,10 @@ def bench_filter(k: int, batch: int, repeats: int, programs: dict | None = None)
         calls = {}
         for prefix, inst in sets.items():
             args = shard_runs(tuple(jnp.asarray(x) for x in inst[:n_args]))
-            shape = tuple((x.shape, x.dtype) for x in args)
-            if shape not in programs:
-                fn = jax.jit(per_device(jax.vmap(_solve), batch, (True,) * n_args))
-                t0 = time.perf_counter()
-                programs[shape] = fn.lower(*args).compile()
-                out[f"{prefix}{name}_compile_s"] = time.perf_counter() - t0
-            calls[prefix] = functools.partial(programs[shape], *args)
+            program, compile_s = _program(programs, _solve, args, batch)
+            if compile_s is not None:
+                out[f"{prefix}{name}_compile_s"] = compile_s
+            calls[prefix] = functools.partial(program, *args)
             out[f"{prefix}{name}_mean_rounds"] = float(jnp.mean(calls[prefix]().rounds))
         seconds = _timed_together(calls, repeats=repeats)
         for prefix, t in seconds.items():
@@ -190,6 +203,57 @@ def bench_filter(k: int, batch: int, repeats: int, programs: dict | None = None)
         if k > PAD_BASE:
             out[f"padded_{name}_cost_ratio"] = seconds["padded_"] / seconds["base_"]
     return out
+
+
+OBSTACLES_NEAR = 4
+"""At most this many of an obstacle instance's K obstacles are near (the rest are inert)."""
+
+
+def obstacle_instances(k: int, batch: int, near_max: int = OBSTACLES_NEAR, seed: int = 7):
+    """A robot at the origin among K circular obstacles, as the rollout meets them: up to
+    ``near_max`` near (h in [-0.05, 0.4]), the rest far enough to be provably inert (their
+    slack's lower bound over the box is positive). Rows are constraint (6),
+    ``grad h . u - b ||u|| >= -gamma h + a``, with unit gradients; the box half-width ``v`` is
+    per instance. -> ``u_nom`` ``(B, 2)``, ``G`` ``(B, K, 2)``, ``c`` ``(B, K)``, ``b``
+    ``(B, K)``, ``v`` ``(B,)``. (The distribution of ``tests/test_filter.py``'s
+    ``_obstacle_instances``, which its working-set cross-check solves.)"""
+    rng = np.random.default_rng(seed)
+    v = rng.uniform(0.3, 1.5, batch)
+    gamma = rng.uniform(1.0, 3.0, (batch, 1))
+    a = rng.uniform(0.0, 0.3, (batch, k))
+    b = rng.uniform(0.0, 0.6, (batch, k))
+    inert_h = (math.sqrt(2) * v[:, None] * (1.0 + b) + a) / gamma  # lb_k >= 0 beyond this h
+    near = np.argsort(rng.random((batch, k)), 1) < rng.integers(0, near_max + 1, (batch, 1))
+    h = np.where(near, rng.uniform(-0.05, 0.4, (batch, k)),
+                 inert_h + rng.uniform(0.01, 5.0, (batch, k)))
+    towards = rng.uniform(0, 2 * np.pi, (batch, k))
+    grad = -np.stack([np.cos(towards), np.sin(towards)], -1)  # points away from the obstacle
+    u_nom = rng.normal(size=(batch, 2)) * v[:, None] * 1.5
+    return u_nom, grad, -gamma * h + a, b, v
+
+
+def _solve_box(u, g, cc, v, bb):  # the box a per-instance half-width, as in the rollout
+    return safety_filter(u, g, cc, v, bb)
+
+
+def bench_obstacles(k: int, batch: int, repeats: int, programs: dict | None = None) -> dict:
+    """Filter solves per second on :func:`obstacle_instances` (b > 0, few rows active, a box
+    per instance) for K rows at one batch size, the rollout's working set: ``call_ms`` the
+    median seconds of one batched call in ms, ``solves_per_s``, ``mean_rounds`` (working-set
+    rounds per instance), ``feasible_share``, ``dtype`` and ``compile_s`` (where this call
+    compiled the shape; ``programs`` as for :func:`bench_filter`)."""
+    u_nom, G, c, b, v = obstacle_instances(k, batch)
+    args = shard_runs(tuple(jnp.asarray(x) for x in (u_nom, G, c, v, b)))
+    program, compile_s = _program({} if programs is None else programs, _solve_box, args, batch)
+    call = functools.partial(program, *args)
+    res = call()
+    out = {"K": k, "batch": batch, "dtype": str(args[0].dtype)}
+    if compile_s is not None:
+        out["compile_s"] = compile_s
+    t = _timed(call, repeats=repeats)
+    return out | {"call_ms": 1e3 * t, "solves_per_s": batch / t,
+                  "mean_rounds": float(jnp.mean(res.rounds)),
+                  "feasible_share": float(jnp.mean(res.feasible))}
 
 
 CBFPY_BACKENDS = ("qpax", "elastiqp")
@@ -270,106 +334,17 @@ def bench_tables(name: str, world, cell: float = 0.5, n_pairs: int = 64) -> dict
             "table_mib": tab.slopes.nbytes / 2**20, "peak_rss_mib": peak_rss_mib()}
 
 
-def _wide_world():
+def wide_world():
     """The Gap world's obstacles in a 50 m x 50 m workspace: a 100 x 100-cell grid."""
-    from calm_jax.worlds.world import gap_world, make_world
+    from calm_jax.worlds.builders import gap_world, make_world
 
     g = jax.device_get(gap_world())
     return make_world(g.centers, g.radii, g.beacons, (-10.0, -25.0), (40.0, 25.0), g.start,
                       g.goal, g.route)
 
 
-def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(prog="calm-jax-bench", description=__doc__)
-    ap.add_argument("--batches", default="1,64,1024,8192")
-    ap.add_argument("--robots", default="r0,r1,r2")
-    ap.add_argument("--worlds", default="gap")
-    ap.add_argument("--dynamics", default="single_integrator",
-                    help="comma-separated dynamics names (conf/dynamics/)")
-    ap.add_argument("--steps", type=int, default=250, help="horizon in steps per run")
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--filter-k", default="2,8,30", help="K values for the filter-alone mode")
-    ap.add_argument("--filter-batch", type=int, default=1024)
-    ap.add_argument("--tables", action="store_true", help="also time the Lipschitz table build")
-    ap.add_argument("--compare", action="store_true",
-                    help="also time cbfpy (qpax and elastiqp backends, if installed) on the "
-                         "same half-plane filters, K as --filter-k")
-    ap.add_argument("--profile", action="store_true",
-                    help="also profile one call of each rollout of at most 2^19 robot-steps "
-                         "(jax.profiler): each part of the step's share of the kernel time, and "
-                         "the costliest kernels")
-    ap.add_argument("--json", default=None, help="write all figures to this JSON file")
-    a = ap.parse_args(argv)
-    if a.json:
-        check_output_dir(Path(a.json).parent, "calm-jax-bench")
-    runtime.enable_host_devices()  # (no compilation cache: compile times are measured)
-    rows, frows, trows = [], [], []
-    if a.tables:
-        from calm_jax.worlds.world import gap_world
+def table_worlds() -> list[tuple[str, object]]:
+    """The worlds whose table build ``--tables`` times, as (name, world)."""
+    from calm_jax.worlds.builders import gap_world
 
-        print(f"{'tables':<10}{'cells':>9}{'K':>4}{'first s':>9}{'warm s':>8}{'MiB':>8}"
-              f"{'peak MiB':>10}")
-        for name, w in (("gap", gap_world()), ("100x100", _wide_world())):
-            t = bench_tables(name, w)
-            trows.append(t)
-            print(f"{name:<10}{t['cells']:>9}{t['obstacles']:>4}{t['first_s']:>9.2f}"
-                  f"{t['warm_s']:>8.2f}{t['table_mib']:>8.1f}{t['peak_rss_mib']:>10.0f}",
-                  flush=True)
-    print(f"{'dynamics':<19}{'world':<10}{'robot':<6}{'batch':>7}{'compile s':>11}{'run s':>9}"
-          f"{'M steps/s':>11}{'peak MiB':>10}")
-    for dyn, world, robot in itertools.product(a.dynamics.split(","), a.worlds.split(","),
-                                               a.robots.split(",")):
-        for batch in (int(b) for b in a.batches.split(",")):
-            jax.clear_caches()  # each row's compile cold (rows may share a program)
-            r = bench_rollout(world, robot, batch, a.steps, a.repeats, dyn)
-            rows.append(r)
-            print(f"{dyn:<19}{world:<10}{robot:<6}{batch:>7}{r['compile_s']:>11.2f}"
-                  f"{r['run_s']:>9.3f}{r['robot_steps_per_s'] / 1e6:>11.3f}"
-                  f"{r['peak_rss_mib']:>10.0f}", flush=True)
-    if a.profile:
-        print("\nprofiles (one call each; shares of the kernel time summed over the devices):")
-        profile_rows(rows)
-    if a.filter_k:
-        print(f"\nfilter alone, batch {a.filter_batch}, working set 4, split over "
-              f"{jax.device_count()} device(s) as the rollout's batch:")
-        print(f"{'K':>4}{'b=0 M solves/s':>16}{'b>0 M solves/s':>16}"
-              f"   K = {PAD_BASE} padded to K, cost / K = {PAD_BASE}'s: b=0, b>0")
-        filters = {}  # (each shape's filter compiled once)
-        for k in (int(x) for x in a.filter_k.split(",")):
-            f = bench_filter(k, a.filter_batch, a.repeats, filters)
-            frows.append(f)
-            padded = "".join(f"{f[f'padded_{n}_cost_ratio']:>9.2f}"
-                             for n in ("b0", "b_pos") if f"padded_{n}_cost_ratio" in f)
-            print(f"{k:>4}{f['b0_solves_per_s'] / 1e6:>16.3f}"
-                  f"{f['b_pos_solves_per_s'] / 1e6:>16.3f}{padded}", flush=True)
-    crows = []
-    if a.compare:
-        for k in (int(x) for x in (a.filter_k or "2,8,30").split(",")):
-            crow = bench_cbfpy(a.filter_batch, a.repeats, k)
-            if crow is None:
-                print("\ncompare: cbfpy is not installed (pip install cbfpy 'elastiqp[jax]'); "
-                      "skipped")
-                break
-            crows.append(crow)
-            line = [f"K = {k}, b = 0, batch {a.filter_batch}: calm_jax "
-                    f"{crow['calm_jax_solves_per_s'] / 1e6:.3f} M solves/s"]
-            for backend in CBFPY_BACKENDS:
-                if f"speedup_vs_{backend}" in crow:
-                    line.append(f"cbfpy+{backend} {crow[f'cbfpy_{backend}_solves_per_s'] / 1e6:.4f}"
-                                f" M ({crow[f'speedup_vs_{backend}']:.1f}x; max |du| "
-                                f"{crow[f'cbfpy_{backend}_max_abs_diff']:.1e} over "
-                                f"{crow[f'cbfpy_{backend}_compared']})")
-                else:
-                    line.append(f"cbfpy+{backend} failed: {crow[f'cbfpy_{backend}_error']}")
-            print(("\n" if k == 2 else "") + "; ".join(line), flush=True)
-    if a.json:
-        write_json(a.json, {
-            "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                        "cpu_count": __import__("os").cpu_count(), "python": sys.version},
-            "jax": jax.__version__, "backend": jax.default_backend(),
-            "devices": [str(d) for d in jax.devices()], "rollout": rows, "filter": frows,
-            "tables": trows, "compare": crows})
-
-
-if __name__ == "__main__":
-    main()
+    return [("gap", gap_world()), ("100x100", wide_world())]
