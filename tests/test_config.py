@@ -58,12 +58,14 @@ def test_every_field_declares_its_rule_beside_it():
 def test_the_schema_imports_no_jax():
     code = ("import sys, calm_jax.config.schema; "
             "assert not [m for m in sys.modules if m.split('.')[0] in ('jax', 'numpy') "
-            "or m in ('calm_jax.worlds.world', 'calm_jax.config.validate')], sorted(sys.modules)")
+            "or m in ('calm_jax.worlds.world', 'calm_jax.worlds.builders', "
+            "'calm_jax.config.validate')], sorted(sys.modules)")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
 
 def test_start_inside_an_obstacle_is_reported_with_its_geometry():
-    from calm_jax.worlds.world import geometry_problems, make_world
+    from calm_jax.worlds.builders import make_world
+    from calm_jax.worlds.world import geometry_problems
 
     w = make_world([(0.0, 0.0)], [1.0], [(1.0, 1.0)], (-5, -5), (5, 5), (0.5, 0.0), (4, 4),
                    [(0.5, 0.0), (4, 4)])
@@ -104,10 +106,10 @@ def test_gamma_dt_error_names_both_fields():
 
 @pytest.mark.parametrize("argv", [["--out", "/proc/nope"], ["--out", "/dev/null/x"]])
 def test_unwritable_output_folder_is_one_line_and_exit_2(argv, capsys):
-    from calm_jax.run import reproduction
+    from calm_jax.cli import reproduce
 
     with pytest.raises(SystemExit) as e:
-        reproduction.main(argv)
+        reproduce.main(argv)
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("calm-jax-reproduce: cannot write")
@@ -115,7 +117,7 @@ def test_unwritable_output_folder_is_one_line_and_exit_2(argv, capsys):
 
 
 def test_bench_json_path_is_checked_before_any_work(capsys):
-    from calm_jax.run import bench
+    from calm_jax.cli import bench
 
     with pytest.raises(SystemExit) as e:
         bench.main(["--json", "/proc/nope/bench.json", "--batches", "1"])

@@ -1,25 +1,24 @@
-"""``calm-jax-reproduce --out DIR``: the paper's experiments E1-E3 and E4 (the robots: each
-dynamics under R0/R1/R2) in one batched call, with Tables I-VIII and E4 (Markdown and CSV),
-Figures 9-13 (PNG) and ``report.md`` beside the paper's numbers. Jobs are composed from
-``conf/experiment/e*.yaml`` exactly as ``calm-jax -m +experiment=eN`` would compose them.
+"""The paper's experiments E1-E3 and E4 (the robots: each dynamics under R0/R1/R2) as one
+batched call of :mod:`calm_jax.run.engine`: composing their jobs from ``conf/experiment/e*.yaml``
+(exactly as ``calm-jax -m +experiment=eN`` would compose them), running them, and the data of
+Tables I-VIII and E4, Figures 9-13 and ``report.md`` beside the paper's numbers. The command
+line that writes them is :mod:`calm_jax.cli.reproduce` (``calm-jax-reproduce --out DIR``).
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
-import time
-from pathlib import Path
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from calm_jax.config import schema
-from calm_jax.io import plots
-from calm_jax.io.files import check_output_dir, write_atomic, write_json
 from calm_jax.model.perception import Perception
-from calm_jax.run import engine, runtime
-from calm_jax.worlds.world import build_world
+from calm_jax.run import engine
+from calm_jax.worlds.builders import build_world
+from calm_jax.worlds.world import World
 
 EXPERIMENTS = ("e1", "e2", "e3", "e4")
 DYNAMICS_COLORS = {"single_integrator": "tab:green", "unicycle": "tab:purple",
@@ -78,19 +77,27 @@ def _fmt(v, nd=2):
     return str(v)
 
 
-def write_table(out: Path, stem: str, header: list[str], rows: list[list], caption: str) -> str:
-    """Write <stem>.md and <stem>.csv atomically; -> the Markdown text."""
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(header)
-    w.writerows([["" if v is None else v for v in r] for r in rows])
-    write_atomic(out / f"{stem}.csv", buf.getvalue().encode())
-    md = [f"**{caption}**", "", "| " + " | ".join(header) + " |",
-          "|" + "---|" * len(header)]
-    md += ["| " + " | ".join(_fmt(v) for v in r) + " |" for r in rows]
-    text = "\n".join(md) + "\n"
-    write_atomic(out / f"{stem}.md", text.encode())
-    return text
+@dataclass(frozen=True)
+class Table:
+    """One table of the report: written as ``<stem>.csv`` and ``<stem>.md``."""
+
+    stem: str
+    header: list[str]
+    rows: list[list]
+    caption: str
+
+    def csv_bytes(self) -> bytes:
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(self.header)
+        w.writerows([["" if v is None else v for v in r] for r in self.rows])
+        return buf.getvalue().encode()
+
+    def markdown(self) -> str:
+        md = [f"**{self.caption}**", "", "| " + " | ".join(self.header) + " |",
+              "|" + "---|" * len(self.header)]
+        md += ["| " + " | ".join(_fmt(v) for v in r) + " |" for r in self.rows]
+        return "\n".join(md) + "\n"
 
 
 def _mean(vals):
@@ -98,7 +105,7 @@ def _mean(vals):
     return float(np.mean(vals)) if vals else None
 
 
-def table_e1(out, e1):
+def table_e1(e1: dict) -> Table:
     header = ["metric"] + [f"{w} {r.upper()}" for w in ("gap", "cluttered")
                            for r in ("r0", "r1", "r2")]
     keys = [("c_eff [m]", "c_eff", 1), ("% CBF", "cbf_active_frac", 100),
@@ -127,12 +134,12 @@ def table_e1(out, e1):
     for i, label in enumerate(("paper c_eff [m]", "paper % CBF", "paper mean ‖Δu‖")):
         paper.append([label] + [PAPER_TABLE_I[(w, r)][i] for w in ("gap", "cluttered")
                                 for r in ("r0", "r1", "r2")])
-    return write_table(out, "table1_e1", header, rows + paper,
-                       "Table I - E1: overall performance (mean over 3 seeds; paper rows below)")
+    return Table("table1_e1", header, rows + paper,
+                 "Table I - E1: overall performance (mean over 3 seeds; paper rows below)")
 
 
-def tables_e2(out, e2):
-    texts = []
+def tables_e2(e2: dict) -> list[Table]:
+    e2_tables = []
     for param, roman in E2_PARAMS:
         vals, pt, ps, pb = PAPER_E2[param]
         header = [param] + [str(v) for v in vals]
@@ -147,22 +154,22 @@ def tables_e2(out, e2):
                 ["status"] + [("invalid: " + ours[v]["error"]) if ours[v] and ours[v].get("error")
                               else ", ".join(ours[v]["status"]) for v in vals],
                 ["paper t_goal [s]"] + pt, ["paper N_switches"] + ps, ["paper mean beta"] + pb]
-        texts.append(write_table(out, f"table{roman.lower()}_e2_{param}", header, rows,
-                                 f"Table {roman} - E2: sensitivity to {param} (R2, Gap, seed 0)"))
-    return texts
+        e2_tables.append(Table(f"table{roman.lower()}_e2_{param}", header, rows,
+                               f"Table {roman} - E2: sensitivity to {param} (R2, Gap, seed 0)"))
+    return e2_tables
 
 
-def table_e3(out, e3):
+def table_e3(e3: dict) -> Table:
     sig = sorted(e3)
     rows = [["c_eff [m]"] + [e3[s]["c_eff"] for s in sig],
             ["reached goal"] + [e3[s]["reached_goal"] for s in sig],
             ["mean margin M [m]"] + [e3[s]["mean_margin"] for s in sig],
             ["paper c_eff [m]"] + [PAPER_E3.get(s) for s in sig]]
-    return write_table(out, "table8_e3", ["sigma_max"] + [str(s) for s in sig], rows,
-                       "Table VIII - E3: effect of sigma_max (R2, Gap, seed 0)")
+    return Table("table8_e3", ["sigma_max"] + [str(s) for s in sig], rows,
+                 "Table VIII - E3: effect of sigma_max (R2, Gap, seed 0)")
 
 
-def table_e4(out, e4) -> str:
+def table_e4(e4: dict) -> Table:
     """E4: one row per dynamics and robot; per world the mean c_eff, goals and collisions (of
     3 seeds), mean time to goal and % CBF active."""
     rows = []
@@ -177,9 +184,9 @@ def table_e4(out, e4) -> str:
             rows.append(row)
     header = ["dynamics", "robot"] + [f"{w} {k}" for w in ("gap", "cluttered") for k in (
         "c_eff [m]", "goal (of 3)", "collisions", "t_goal [s]", "% CBF")]
-    return write_table(out, "table_e4_robots", header, rows,
-                       "Table E4 - robots: each dynamics under R0/R1/R2 (3 seeds, paper "
-                       "defaults; t_goal over the runs that reached the goal)")
+    return Table("table_e4_robots", header, rows,
+                 "Table E4 - robots: each dynamics under R0/R1/R2 (3 seeds, paper "
+                 "defaults; t_goal over the runs that reached the goal)")
 
 
 def _e2_cell(overrides: list[str], cfg: schema.Config) -> tuple[str, float]:
@@ -225,7 +232,7 @@ def readings_jobs() -> list[tuple[tuple[str, str], str, list[str], schema.Config
     # the same static signature as E1-E3, so the whole reproduction stays one compilation)
 
 
-def table_readings(out, results) -> str:
+def table_readings(results: dict) -> Table:
     """One row per progress reading: E2's direction agreement with Tables II-VII, switches at
     the paper's defaults, and E1's R2 results."""
     rows = []
@@ -247,10 +254,108 @@ def table_readings(out, results) -> str:
               "switches at defaults "
               "(paper 23)", "gap R2 c_eff [m]", "gap R2 goal (of 3)", "cluttered R2 c_eff [m]",
               "cluttered R2 goal (of 3)", "R2 collisions"]
-    return write_table(out, "e2_readings", header, rows,
-                       "E2 readings - the supervisor's progress metric Pi_T: E2's direction "
-                       "agreement with Tables II-VII (t_goal and N_switches, first to last "
-                       "value) and E1's R2 results, per reading")
+    return Table("e2_readings", header, rows,
+                 "E2 readings - the supervisor's progress metric Pi_T: E2's direction "
+                 "agreement with Tables II-VII (t_goal and N_switches, first to last "
+                 "value) and E1's R2 results, per reading")
+
+
+# -- running ----------------------------------------------------------------------------------
+
+Progress = Callable[[str], None]
+ExperimentJob = tuple[str, list[str], object]
+"""(experiment, overrides, composed DictConfig) of one E1-E4 job."""
+ReadingJob = tuple[tuple[str, str], str, list[str], schema.Config]
+"""((progress source, reading), experiment, overrides, config) of one E2-readings job."""
+
+
+@dataclass
+class Reproduction:
+    """The outcome of every job, keyed as the tables and figures read it."""
+
+    jobs: list[ExperimentJob]
+    readings_jobs: list[ReadingJob]
+    compiles: int = 0  # compilations of the batched rollout the call made
+    metrics: list[dict] = field(default_factory=list)  # metrics.json: one row per E1-E4 job
+    e1: dict = field(default_factory=dict)  # (world, robot, seed) -> metrics
+    e2: dict = field(default_factory=dict)  # (parameter, value) -> metrics (or its error)
+    e3: dict = field(default_factory=dict)  # sigma_max -> metrics
+    e4: dict = field(default_factory=dict)  # (dynamics, world, robot, seed) -> metrics
+    recs: dict = field(default_factory=dict)  # E1 (world, robot) -> records of seed 0
+    e3_recs: dict = field(default_factory=dict)  # E3 sigma_max -> records
+    e4_paths: dict = field(default_factory=dict)  # E4 world -> dynamics -> R2's (T, 2) path
+    readings: dict = field(default_factory=dict)  # (source, reading) -> [(e, ov, cfg, metrics)]
+
+
+def compose_jobs(say: Progress) -> tuple[list[ExperimentJob], list[ReadingJob]]:
+    """Every E1-E4 job and every E2-readings job, announcing each experiment's count."""
+    jobs: list[ExperimentJob] = []
+    for e in EXPERIMENTS:
+        ej = experiment_jobs(e)
+        say(f"{e}: {len(ej)} jobs composed from conf/experiment/{e}.yaml")
+        jobs += [(e, ov, cfg) for ov, cfg in ej]
+    rjobs = readings_jobs()
+    say(f"E2 readings: {len(rjobs)} jobs (E2 and E1's R2 under each progress reading)")
+    return jobs, rjobs
+
+
+def _job_metrics(res: engine.JobResult) -> dict:
+    return res.metrics if res.error is None else {"error": "; ".join(res.error.problems)}
+
+
+def _collect(rep: Reproduction, e: str, ov: list[str], raw, res: engine.JobResult) -> None:
+    """File one E1-E4 job's result under its experiment's keys."""
+    cfg = schema.to_config(raw)
+    m = _job_metrics(res)
+    rep.metrics.append({"experiment": e, "overrides": ov, **m})
+    if e == "e1" and res.error is None:
+        rep.e1[(cfg.world.name, cfg.robot.name, cfg.seed)] = m
+        if cfg.seed == 0:
+            rep.recs[(cfg.world.name, cfg.robot.name)] = res.records
+    elif e == "e2":
+        rep.e2[_e2_cell(ov, cfg)] = m
+    elif e == "e4" and res.error is None:
+        rep.e4[(cfg.dynamics.name, cfg.world.name, cfg.robot.name, cfg.seed)] = m
+        if cfg.seed == 0 and cfg.robot.name == "r2":
+            rep.e4_paths.setdefault(cfg.world.name, {})[cfg.dynamics.name] = np.asarray(
+                res.records["x"])[np.asarray(res.records["alive"])][:, :2]
+    elif e == "e3" and res.error is None:
+        rep.e3[cfg.perception.sigma_max] = m
+        rep.e3_recs[cfg.perception.sigma_max] = res.records
+
+
+def run_reproduction(jobs: list[ExperimentJob], rjobs: list[ReadingJob], *,
+                     progress: Progress | None = None) -> Reproduction:
+    """Run every job in ONE batched engine call; -> their results, filed."""
+    rep = Reproduction(jobs, rjobs)
+    compiles = engine.compile_count()
+    results = engine.run_configs([cfg for _, _, cfg in jobs] + [j[3] for j in rjobs],
+                                 progress=progress)
+    rep.compiles = engine.compile_count() - compiles
+    for (reading, e, ov, cfg), res in zip(rjobs, results[len(jobs):], strict=True):
+        rep.readings.setdefault(reading, []).append((e, ov, cfg, _job_metrics(res)))
+    for (e, ov, raw), res in zip(jobs, results[:len(jobs)], strict=True):
+        _collect(rep, e, ov, raw, res)
+    return rep
+
+
+# -- tables, figures, report ------------------------------------------------------------------
+
+def tables(rep: Reproduction) -> list[Table]:
+    """Tables I-VIII, E2 readings and E4, in the report's order."""
+    return [table_e1(rep.e1), *tables_e2(rep.e2), table_e3(rep.e3),
+            table_readings(rep.readings), table_e4(rep.e4)]
+
+
+def paper_worlds() -> tuple[dict[str, World], Perception]:
+    """The Gap and Cluttered worlds and the perception model of the default config."""
+    base = schema.Config()
+    worlds = {w: build_world(schema.replace(base, **{"world.name": w}).world)
+              for w in ("gap", "cluttered")}
+    pe = base.perception
+    perc = Perception(*(np.float64(v) for v in (pe.sigma_min, pe.sigma_max, pe.s_max,
+                                                 pe.confidence, pe.noise_trunc)))
+    return worlds, perc
 
 
 def _trace(rec, key):
@@ -259,109 +364,55 @@ def _trace(rec, key):
     return np.arange(len(y)) * 0.02, y
 
 
-def figures(out, recs, e3_recs, worlds, perc):
-    paths = []
-    traj = {w: {r: np.asarray(rec["x"])[np.asarray(rec["alive"])] for (ww, r), rec in
+def e1_trajectories(recs: dict, worlds) -> dict:
+    """Figure 9: world -> robot -> E1's true path (seed 0)."""
+    return {w: {r: np.asarray(rec["x"])[np.asarray(rec["alive"])] for (ww, r), rec in
                 recs.items() if ww == w} for w in worlds}
-    paths.append(plots.fig_worlds(worlds, perc, out / "fig9_worlds.png", traj))
-    panels = {f"{w} world (seed 0)": {r.upper(): _trace(recs[(w, r)], "margin")
-                                      for r in ("r0", "r1", "r2")} for w in worlds}
-    paths.append(plots.fig_traces(panels, r"margin $M(\hat x)$ [m]", out / "fig10_margins.png",
-                                  "Fig. 10 - E1: safety margin of the most binding obstacle"))
+
+
+def e1_margin_panels(recs: dict, worlds) -> dict:
+    """Figure 10: per world, each robot's margin over time (seed 0)."""
+    return {f"{w} world (seed 0)": {r.upper(): _trace(recs[(w, r)], "margin")
+                                    for r in ("r0", "r1", "r2")} for w in worlds}
+
+
+def e3_noise_panels(e3_recs: dict) -> dict:
+    """Figure 11: per sigma_max, the estimated and the true noise over time."""
     panels = {}
     for s, rec in sorted(e3_recs.items()):
         t, est = _trace(rec, "sigma_star")
         _, true = _trace(rec, "sigma_true")
         panels[f"sigma_max = {s}"] = {r"estimated $\tilde\sigma^*(\hat x)$": (t, est),
                                       r"true $\sigma(x)$": (t, true)}
-    paths.append(plots.fig_traces(panels, "noise [m]", out / "fig11_noise.png",
-                                  "Fig. 11 - E3: estimated vs true noise (R2, Gap)"))
+    return panels
+
+
+def e3_margin_panels(e3_recs: dict) -> dict:
+    """Figure 12: one panel, the margin over time for each sigma_max."""
     lines = {f"sigma_max = {s}": _trace(rec, "margin") for s, rec in sorted(e3_recs.items())}
-    paths.append(plots.fig_traces({"Gap world, R2, seed 0": lines}, r"margin $M(\hat x)$ [m]",
-                                  out / "fig12_margins_sigma.png",
-                                  "Fig. 12 - E3: safety margin for each sigma_max"))
-    return paths
+    return {"Gap world, R2, seed 0": lines}
 
 
-def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(prog="calm-jax-reproduce", description=__doc__)
-    ap.add_argument("--out", default="calm_jax_results", help="output folder")
-    a = ap.parse_args(argv)
-    runtime.setup_process()
-    out = check_output_dir(a.out, "calm-jax-reproduce")
-    t0 = time.perf_counter()
-    say = runtime.default_progress
-    jobs = []
-    for e in EXPERIMENTS:
-        ej = experiment_jobs(e)
-        say(f"{e}: {len(ej)} jobs composed from conf/experiment/{e}.yaml")
-        jobs += [(e, ov, cfg) for ov, cfg in ej]
-    rjobs = readings_jobs()
-    say(f"E2 readings: {len(rjobs)} jobs (E2 and E1's R2 under each progress reading)")
-    compiles = engine.compile_count()
-    results = engine.run_configs([cfg for _, _, cfg in jobs] + [j[3] for j in rjobs],
-                                progress=say)
-    compiles = engine.compile_count() - compiles
-    readings: dict = {}
-    for (reading, e, ov, cfg), res in zip(rjobs, results[len(jobs):], strict=True):
-        m = res.metrics if res.error is None else {"error": "; ".join(res.error.problems)}
-        readings.setdefault(reading, []).append((e, ov, cfg, m))
-    results = results[:len(jobs)]
-    e1, e2, e3, e4, recs, e3_recs, all_metrics = {}, {}, {}, {}, {}, {}, []
-    e4_paths: dict = {}
-    for (e, ov, raw), res in zip(jobs, results, strict=True):
-        cfg = schema.to_config(raw)
-        m = res.metrics if res.error is None else {"error": "; ".join(res.error.problems)}
-        all_metrics.append({"experiment": e, "overrides": ov, **m})
-        if e == "e1" and res.error is None:
-            e1[(cfg.world.name, cfg.robot.name, cfg.seed)] = m
-            if cfg.seed == 0:
-                recs[(cfg.world.name, cfg.robot.name)] = res.records
-        elif e == "e2":
-            e2[_e2_cell(ov, cfg)] = m
-        elif e == "e4" and res.error is None:
-            e4[(cfg.dynamics.name, cfg.world.name, cfg.robot.name, cfg.seed)] = m
-            if cfg.seed == 0 and cfg.robot.name == "r2":
-                e4_paths.setdefault(cfg.world.name, {})[cfg.dynamics.name] = np.asarray(
-                    res.records["x"])[np.asarray(res.records["alive"])][:, :2]
-        elif e == "e3" and res.error is None:
-            e3[cfg.perception.sigma_max] = m
-            e3_recs[cfg.perception.sigma_max] = res.records
-    run_s = time.perf_counter() - t0
-    say(f"ran {len(jobs)} jobs in {run_s:.1f} s with {compiles} compilation(s); writing outputs")
-    write_json(out / "metrics.json", all_metrics)
-    base = schema.Config()
-    worlds = {w: build_world(schema.replace(base, **{"world.name": w}).world)
-              for w in ("gap", "cluttered")}
-    pe = base.perception
-    perc = Perception(*(np.float64(v) for v in (pe.sigma_min, pe.sigma_max, pe.s_max,
-                                                 pe.confidence, pe.noise_trunc)))
-    tables = [table_e1(out, e1), *tables_e2(out, e2), table_e3(out, e3),
-              table_readings(out, readings), table_e4(out, e4)]
-    figs = figures(out, recs, e3_recs, worlds, perc)
-    figs.append(plots.fig_worlds(worlds, perc, out / "fig13_robots.png", e4_paths,
-                                 DYNAMICS_COLORS, " - E4: R2's true path per dynamics (seed 0)"))
-    total = time.perf_counter() - t0
+def report_text(rep: Reproduction, table_texts: list[str], figure_stems: list[tuple[str, str]],
+                run_s: float, total: float) -> str:
+    """``report.md``: the run's account, the certificates, every table and figure
+    (``figure_stems``: (stem, file name) of each)."""
+    jobs = rep.jobs
     counts = ", ".join(f"{e}: {sum(j[0] == e for j in jobs)}" for e in EXPERIMENTS)
-    counts += f", E2 readings: {len(rjobs)}"
+    counts += f", E2 readings: {len(rep.readings_jobs)}"
     report = ["# calm-jax reproduction of CALM-CBF (E1-E3) and the robots (E4)", "",
-              f"{len(jobs)} jobs ({counts}) in one batched call: {compiles} compilation(s), "
+              f"{len(jobs)} jobs ({counts}) in one batched call: {rep.compiles} compilation(s), "
               f"{run_s:.1f} s for the runs, "
               f"{total:.1f} s in all. Paper values are shown beside ours; see README "
               "'Reproduction' for how our model differs.", ""]
-    ok = [m for m in all_metrics if "certified" in m]
+    ok = [m for m in rep.metrics if "certified" in m]
     report += [f"Certificates (README 'Certificates'): {sum(m['certified'] for m in ok)} of "
                f"{len(ok)} runs certified. The defaults use untruncated Gaussian noise "
                "(`noise_truncated` fails), and R2's lower levels read percentile envelopes "
                "(`beta_100` fails): these runs take the paper's risks, outside the guarantee.",
                ""]
-    for t in tables:
+    for t in table_texts:
         report += [t, ""]
-    for p in figs:
-        report += [f"![{p.stem}]({p.name})", ""]
-    write_atomic(out / "report.md", "\n".join(report).encode())
-    say(f"done in {total:.1f} s: {out / 'report.md'}")
-
-
-if __name__ == "__main__":
-    main()
+    for stem, name in figure_stems:
+        report += [f"![{stem}]({name})", ""]
+    return "\n".join(report)

@@ -213,34 +213,50 @@ class BatchedLauncher(Launcher):
         sweep_dir = Path(str(self.config.hydra.sweep.dir))
         sweep_dir.mkdir(parents=True, exist_ok=True)
         log.info(f"Launching {len(job_overrides)} jobs {self.where}, batched")
+        jobs = self._compose_resolved(job_overrides, initial_job_idx)
+        calm = [j for j in jobs if j.task_config is not None]
+        engine, compiles_before, n_skipped = self._batch(calm, len(jobs)) if calm else (None, 0, 0)
+        runs = self._run_all(jobs, sweep_dir)
+        if calm:
+            self._log_sweep(engine.compile_count() - compiles_before,
+                            time.perf_counter() - t_start, sweep_dir, jobs, runs, calm, n_skipped)
+        return runs
+
+    def _compose_resolved(self, job_overrides: Sequence[Sequence[str]], initial_job_idx: int
+                          ) -> list[_Job]:
+        """The composed jobs, each calm_jax one with its resolved task config and folder."""
         jobs = self._compose(job_overrides, initial_job_idx)
         for job in jobs:
             resolved = self._resolved_task_config(job.sweep_config)
             if resolved is not None:
                 job.task_config, job.out_dir = resolved
-        calm = [j for j in jobs if j.task_config is not None]
+        return jobs
 
-        engine = None
-        compiles_before = 0
+    def _batch(self, calm: list[_Job], n_jobs: int) -> tuple[Any, int, int]:
+        """Key every calm_jax job, skip those complete (unless ``rerun``), precompute the rest
+        in one batched call; -> (the engine module, its compile count before, n skipped)."""
+        from calm_jax.run import engine  # heavy (jax): only when there is calm_jax work
+
+        compiles_before = engine.compile_count()
+        for job in calm:
+            try:
+                job.key = engine.job_key(job.task_config)
+            except Exception as e:  # its task function raises it again: its job FAILS
+                log.warning(f"job {job.idx}: not batched ({e})")
         n_skipped = 0
-        if calm:
-            from calm_jax.run import engine  # heavy (jax): only when there is calm_jax work
+        if not self.rerun:
+            n_skipped = self._find_complete(calm)
+            if n_skipped:
+                log.info(f"{n_skipped} of {n_jobs} jobs already complete, skipped "
+                         "(hydra.launcher.rerun=true recomputes them)")
+        todo = [j for j in calm if j.stored is None and j.key is not None]
+        if todo:
+            self._precompute(engine, todo)
+        return engine, compiles_before, n_skipped
 
-            compiles_before = engine.compile_count()
-            for job in calm:
-                try:
-                    job.key = engine.job_key(job.task_config)
-                except Exception as e:  # its task function raises it again: its job FAILS
-                    log.warning(f"job {job.idx}: not batched ({e})")
-            if not self.rerun:
-                n_skipped = self._find_complete(calm)
-                if n_skipped:
-                    log.info(f"{n_skipped} of {len(jobs)} jobs already complete, skipped "
-                             "(hydra.launcher.rerun=true recomputes them)")
-            todo = [j for j in calm if j.stored is None and j.key is not None]
-            if todo:
-                self._precompute(engine, todo)
-
+    def _run_all(self, jobs: list[_Job], sweep_dir: Path) -> list[JobReturn]:
+        """Run every job in order through run_job; Ctrl-C logs how to resume, then re-raises."""
+        assert self.config is not None
         runs: list[JobReturn] = []
         try:
             for job in jobs:
@@ -251,20 +267,20 @@ class BatchedLauncher(Launcher):
                         "holds either its complete results or none: rerun the same command "
                         f"(hydra.sweep.dir={sweep_dir}) to run only the jobs not yet complete")
             raise
-
-        if calm:
-            compiles = engine.compile_count() - compiles_before
-            wall = time.perf_counter() - t_start
-            summary_path = self._write_summary(sweep_dir, jobs, runs)
-            n_failed = sum(r.status == JobStatus.FAILED for r in runs)
-            log.info(
-                f"Batched sweep: {len(jobs)} jobs ({len(calm)} calm_jax, {n_failed} failed"
-                + (f", {n_skipped} already complete" if n_skipped else "") + "), "
-                f"{compiles} compilation{'s' if compiles != 1 else ''} of the batched rollout, "
-                f"wall time {wall:.1f} s"
-                + (f", summary {summary_path}" if summary_path else "")
-            )
         return runs
+
+    def _log_sweep(self, compiles: int, wall: float, sweep_dir: Path, jobs: list[_Job],
+                   runs: Sequence[JobReturn], calm: list[_Job], n_skipped: int) -> None:
+        """Write the summary, then log the sweep's one-line account."""
+        summary_path = self._write_summary(sweep_dir, jobs, runs)
+        n_failed = sum(r.status == JobStatus.FAILED for r in runs)
+        log.info(
+            f"Batched sweep: {len(jobs)} jobs ({len(calm)} calm_jax, {n_failed} failed"
+            + (f", {n_skipped} already complete" if n_skipped else "") + "), "
+            f"{compiles} compilation{'s' if compiles != 1 else ''} of the batched rollout, "
+            f"wall time {wall:.1f} s"
+            + (f", summary {summary_path}" if summary_path else "")
+        )
 
     def _find_complete(self, calm: list[_Job]) -> int:
         """Set ``stored`` of every job a previous run completed; -> how many."""
