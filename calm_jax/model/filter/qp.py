@@ -90,8 +90,8 @@ QP_KEEP = 2
 most two pieces are active at a 2-D optimum."""
 MINMAX_ROWS = 4
 """Fewest rows in a min-max working set (else the QP's ``k``): at most three pieces are active
-at the min-max point, and a fourth row makes room for an incoming one. (k + 1 rows, as
-before 2026-12-17, ran 1.25x / 1.03x slower at K = 8 / 30 on the bench for no fewer rounds.)"""
+at the min-max point, and a fourth row makes room for an incoming one (fewer rows would need
+more rounds; docs/performance.md)."""
 NORM_BOUNDS = ("exact", "conservative")
 
 _SQRT2 = math.sqrt(2.0)
