@@ -1,5 +1,6 @@
-"""The package's module graph: no import cycles (function-level imports included), a lazy
-``calm_jax`` package, and a jax-free Hydra plugin scan."""
+"""The package's module graph: its layers (an import only goes down, function-level imports
+included), no import cycles, a lazy ``calm_jax`` package, and a jax-free Hydra plugin scan.
+Costs about 3 s (one subprocess)."""
 
 import ast
 import subprocess
@@ -62,6 +63,33 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
         if m not in state and (c := visit(m)):
             return c
     return None
+
+
+LAYERS = ("core", "dynamics", "worlds", "model", "sim", "config", "io", "run", "cli")
+"""calm_jax's subpackages, lowest first (docs/architecture.md draws them): a module may import
+its own layer and the layers before it, never one after it."""
+
+
+def layer(module: str) -> int:
+    """The layer index of a calm_jax module (the top-level package counts as the top)."""
+    parts = module.split(".")
+    return LAYERS.index(parts[1]) if len(parts) > 1 else len(LAYERS)
+
+
+def upward_imports(graph: dict[str, set[str]]) -> list[str]:
+    """Every import of the graph that goes up the layers, as "importer -> imported"."""
+    return [f"{m} -> {d}" for m, deps in sorted(graph.items()) for d in sorted(deps)
+            if layer(d) > layer(m)]
+
+
+def test_every_module_lies_in_a_layer():
+    assert {m.split(".")[1] for m in import_graph() if m != "calm_jax"} == set(LAYERS)
+
+
+def test_imports_only_go_down_the_layers():
+    assert upward_imports({"calm_jax.core.tree": {"calm_jax.sim.step"}}) == [
+        "calm_jax.core.tree -> calm_jax.sim.step"]  # (the check finds a planted violation)
+    assert upward_imports(import_graph()) == []
 
 
 def test_find_cycle_finds_a_planted_cycle():

@@ -109,8 +109,12 @@ def animate_rollout(world: World, rec: dict, dt: float, path, title: str = "",
                       f"h_true {h:6.3f} m  margin {float(margin[t]):.3f}  eps {float(eps[t]):.3f}")
         return path_line, body, err, est, heading, bind, text
 
-    anim = FuncAnimation(fig, draw, frames=len(steps), blit=False)
-    path = Path(path)
+    return _save_gif(fig, FuncAnimation(fig, draw, frames=len(steps), blit=False), Path(path))
+
+
+def _save_gif(fig, anim: FuncAnimation, path: Path) -> Path:
+    """Write the animation to ``path`` atomically (a temporary file beside it, then a rename)
+    and close the figure; -> path."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp.gif", dir=path.parent)
     os.close(fd)
     os.chmod(tmp, 0o644)

@@ -30,7 +30,8 @@ from calm_jax.model.lipschitz import LipschitzTables, build_tables
 from calm_jax.run.report import job_metrics, run_metrics
 from calm_jax.sim.params import RunParams, Static
 from calm_jax.sim.rollout import TRACES, batch_rollout
-from calm_jax.worlds.world import World, pad_world
+from calm_jax.worlds.builders import pad_world
+from calm_jax.worlds.world import World
 
 MAX_CHUNK = 4096
 """Runs per compiled call; larger groups run in chunks of this size (padded, no recompile)."""
@@ -119,8 +120,9 @@ def group_jobs(cfgs: list[Any]) -> tuple[dict[tuple, list[Job]], dict[int, JobRe
 
 
 class Engine:
-    """The one runner of batched rollouts: sweeps (:meth:`run_configs`), seed studies and the
-    bench all run their runs through :meth:`run_batch`.
+    """The one runner of batched rollouts: sweeps (:meth:`run_configs`) and seed studies run
+    their runs through :meth:`run_batch`; the bench builds its groups here (:meth:`seed_group`)
+    and compiles their rollout itself, to time the compile apart from the run.
 
     An engine owns what a sequence of calls shares: the batch sizes it compiled per static
     signature (a later, smaller batch pads up to one of them: no recompile) and an LRU cache of

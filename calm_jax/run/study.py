@@ -3,7 +3,7 @@
 Its command line is ``calm-jax-study`` (:mod:`calm_jax.cli.study`).
 
 Runs are enumerated world-major (world i = seed ``study.world_seed + i`` of
-:func:`calm_jax.worlds.world.random_cluttered_world`), then noise seed (``study.seed + i *
+:func:`calm_jax.worlds.builders.random_cluttered_world`), then noise seed (``study.seed + i *
 seeds_per_world + s``, shared by the robots: common random numbers), then robot; the first
 ``study.n`` of them run. Worlds are processed in chunks of ``study.chunk_worlds``: build the
 chunk's worlds (host, planner included) and their Lipschitz tables (one jitted ``lax.map`` of
@@ -49,12 +49,8 @@ from calm_jax.run import report, runtime
 from calm_jax.run.engine import Engine, compile_count
 from calm_jax.run.intervals import wilson_interval
 from calm_jax.run.runtime import peak_rss_mib
-from calm_jax.worlds.world import (
-    World,
-    narrowest_opening,
-    random_cluttered_world,
-    random_world_problems,
-)
+from calm_jax.worlds.builders import random_cluttered_world, random_world_problems
+from calm_jax.worlds.world import World, narrowest_opening
 
 CSV_FILE, SUMMARY_FILE, FIGURE_FILE = "runs.csv", "summary.json", "study.png"
 ID_COLUMNS = ("world_seed", "robot", "noise_seed", "narrowest_opening")
