@@ -1,6 +1,9 @@
 """The robots beyond the single integrator: the dynamics protocol's maths (tracking, exact
 integration, the body-safety argument of the unicycle's inflated radius, the certified
-Lipschitz bounds) and their config checks."""
+Lipschitz bounds) and their config checks. The maths is jitted once per robot (the examples
+draw values, not shapes): about 5 s in all."""
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -50,20 +53,29 @@ def test_track_moves_the_barrier_point_as_asked(name, p, extra, v):
 @given(p=st.tuples(reals, reals), extra=st.tuples(reals, reals), u=st.tuples(reals, reals))
 def test_integrate_is_the_flow_of_the_held_input(name, p, extra, u):
     """One step of integrate equals the flow of x' = f + g u with u held (RK4, 100 steps)."""
+    x, u = _state(ROBOTS[name], p, extra), jnp.array(u)  # float64 (conftest)
+    step, flow = _integrate_and_flow(name)
+    np.testing.assert_allclose(step(x, u), flow(x, u), atol=1e-10)
+
+
+@functools.cache
+def _integrate_and_flow(name, dt=0.05, n=100):
+    """jit(integrate) and jit(RK4 flow of x' = f + g u over dt in n steps) of a robot."""
     dyn = ROBOTS[name]
-    x, u, dt, n = _state(dyn, p, extra), jnp.array(u), 0.05, 100  # float64 (conftest)
 
-    def f(y):
-        return dyn.drift(y) + dyn.input_matrix(y) @ u
+    def flow(x, u):
+        def f(y):
+            return dyn.drift(y) + dyn.input_matrix(y) @ u
 
-    def rk4(_, y, h=dt / n):
-        k1 = f(y)
-        k2 = f(y + h / 2 * k1)
-        k3 = f(y + h / 2 * k2)
-        return y + h / 6 * (k1 + 2 * k2 + 2 * k3 + f(y + h * k3))
+        def rk4(_, y, h=dt / n):
+            k1 = f(y)
+            k2 = f(y + h / 2 * k1)
+            k3 = f(y + h / 2 * k2)
+            return y + h / 6 * (k1 + 2 * k2 + 2 * k3 + f(y + h * k3))
 
-    np.testing.assert_allclose(dyn.integrate(x, u, dt), jax.lax.fori_loop(0, n, rk4, x),
-                               atol=1e-10)
+        return jax.lax.fori_loop(0, n, rk4, x)
+
+    return jax.jit(lambda x, u: dyn.integrate(x, u, dt)), jax.jit(flow)
 
 
 @settings(max_examples=200, deadline=None, derandomize=True)
@@ -90,13 +102,22 @@ def test_lipschitz_sup_bounds_the_derivatives(name, p, extra):
     rho = float(jnp.linalg.norm(dyn.barrier_point(x) - CENTER))
     if rho < RADIUS + D_ROBOT / 2 + dyn.barrier_offset:
         return
-    h_fn = obstacle_barrier(dyn, CENTER, RADIUS)
-    jac = jax.jacobian(lambda y: lie_derivatives(h_fn, y, dyn))(x)
+    jacobian, sup = _jacobian_and_bound(name)
+    jac = jax.device_get(jacobian(x))
     norms = [n for cols in (slice(0, 2), slice(2, None))  # blocks: position, then the rest
              for n in (np.linalg.norm(jac[1][cols]), np.linalg.norm(jac[2][:, cols], 2),
                        np.linalg.norm(jac[0][cols]))]
-    bound = np.asarray(dyn.lipschitz_sup(jnp.asarray(rho)))
+    bound = np.asarray(sup(jnp.asarray(rho)))
     assert np.all(np.asarray(norms) <= bound * (1 + 1e-5) + 1e-6), (norms, bound)
+
+
+@functools.cache
+def _jacobian_and_bound(name):
+    """jit(x -> the Jacobian of (L_f B, L_g B, B)) and jit(lipschitz_sup) of a robot."""
+    dyn = ROBOTS[name]
+    h_fn = obstacle_barrier(dyn, CENTER, RADIUS)
+    return (jax.jit(jax.jacobian(lambda y: lie_derivatives(h_fn, y, dyn))),
+            jax.jit(dyn.lipschitz_sup))
 
 
 def test_every_dynamics_has_a_config_file_and_takes_its_schema_fields():

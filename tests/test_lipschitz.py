@@ -1,5 +1,7 @@
 """Lipschitz constants: global (R0/R1), per-cell percentile tables and runtime envelope (R2)."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -119,11 +121,22 @@ def test_envelope_is_the_linear_percentile_over_the_active_cells(gap_tables, x, 
     np.testing.assert_allclose(np.asarray(env), want, rtol=1e-5, atol=1e-6)
 
 
-@settings(max_examples=30, deadline=None)
-@given(st.integers(1, 40), st.integers(0, 2**31 - 1), st.booleans())
-def test_sort_rows_is_a_sort(n, seed, ties):
+SORT_SIZES = (1, 2, 7, 16, 31, 32, 33, 40)
+"""Row lengths the sort is checked at: both sides of RANK_SORT_MAX = 32 (the rank sort below,
+jnp.sort above) and the studies' N = 16; one compile each."""
+
+
+@functools.cache
+def _jitted_sort_rows():
     from calm_jax.model.lipschitz import _sort_rows
 
+    return jax.jit(_sort_rows)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.sampled_from(SORT_SIZES), st.integers(0, 2**31 - 1), st.booleans())
+def test_sort_rows_is_a_sort(n, seed, ties):
     rng = np.random.default_rng(seed)
     x = rng.integers(0, 4, (3, 5, n)).astype(float) if ties else rng.normal(size=(3, 5, n))
-    np.testing.assert_array_equal(np.asarray(_sort_rows(jnp.asarray(x))), np.sort(x, -1))
+    np.testing.assert_array_equal(np.asarray(_jitted_sort_rows()(jnp.asarray(x))),
+                                  np.sort(x, -1))

@@ -1,5 +1,7 @@
 """The batched rollout: smoke checks for every scenario, determinism across batching, one
-compilation per static shape, and the paper's qualitative Gap-world result."""
+compilation per static shape, and the paper's qualitative Gap-world result. Eight compiles of
+the rollout, each for a property that needs its own program (a batch size, a horizon, early
+exit or tiling): about 80 s on one core."""
 
 import math
 
@@ -133,10 +135,10 @@ def test_frame_steps_decimate_to_the_alive_steps():
     assert list(frame_steps(np.ones(5, bool))) == [0, 1, 2, 3, 4]
 
 
-def test_sim_animate_writes_a_gif_per_seed(scenarios, run_app, tmp_path):
-    """calm-jax robot=r2 seeds=2 sim.animate=true (the app in-process; it reuses the
-    scenarios' compiled program): one GIF per animated seed, a frame per step of the 0.4 s
-    run, and no records.npz (the records are kept for the animation only)."""
+def test_sim_animate_writes_a_gif_per_seed(run_app, tmp_path):
+    """calm-jax robot=r2 seeds=2 sim.animate=true (the app in-process): one GIF per animated
+    seed, a frame per step of the 0.4 s run, and no records.npz (the records are kept for the
+    animation only)."""
     from PIL import Image
 
     assert run_app("robot=r2", "seeds=2", "sim.horizon=0.4", "sim.animate=true",
