@@ -29,6 +29,21 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
+COSTLIEST_FIRST = ("test_filter.py", "test_rollout.py", "test_diff.py", "test_hydra.py",
+                   "test_resume.py", "test_bench.py", "test_guarantee.py", "test_filter_box.py",
+                   "test_sweepers.py", "test_sharding.py", "test_study.py", "test_fuzz_config.py")
+"""Test files by their cost, costliest first (from the durations of a full run); the others
+follow in collection order."""
+
+
+def pytest_collection_modifyitems(config, items):
+    """Order the files by :data:`COSTLIEST_FIRST`: with ``--dist loadfile`` each worker takes
+    the next file when it is free, so the long files start first and the run ends on short ones
+    (a long file started last would leave the other core idle)."""
+    rank = {name: i for i, name in enumerate(COSTLIEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
 @pytest.fixture(autouse=True)
 def _keep_the_sessions_process_state(monkeypatch):
     """A test that runs a command-line tool in-process (reproduce.main, bench.main, ...) leaves
@@ -41,7 +56,7 @@ def _keep_the_sessions_process_state(monkeypatch):
 
 @pytest.fixture(scope="session")
 def gap():
-    from calm_jax.worlds.world import gap_world
+    from calm_jax.worlds.builders import gap_world
 
     return gap_world()
 
