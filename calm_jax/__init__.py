@@ -1,8 +1,10 @@
 """calm_jax: a JAX-vectorised batch simulator for CALM-CBF safety filters.
 
 Public API (see README; imported lazily, so ``import calm_jax`` does not start JAX):
-    safety_filter, FilterResult          closed-form MR-CBF safety filter (DESIGN §4)
-    World, make_world, gap_world, cluttered_world
+    safety_filter, FilterResult          the exact measurement-robust CBF-QP in closed form
+    make_layer, SafetyLayer, LayerParams, LayerInfo   CALM-CBF under your own nominal input
+    make_env, CalmEnv, Observation, run_key     a gymnax-style environment with the layer built in
+    World, make_world, gap_world, cluttered_world, min_opening
     Config, validate, ConfigError         configuration schema and eager validation
     run_configs                            many configs -> batched rollouts -> per-job results
     RunParams, Static, rollout, batch_rollout   the jitted rollout itself
@@ -20,6 +22,11 @@ _EXPORTS = {
     "run_configs": "calm_jax.run.engine",
     "World": "calm_jax.worlds.world", "cluttered_world": "calm_jax.worlds.builders",
     "gap_world": "calm_jax.worlds.builders", "make_world": "calm_jax.worlds.builders",
+    "make_layer": "calm_jax.run.make", "make_env": "calm_jax.run.make",
+    "SafetyLayer": "calm_jax.sim.layer", "LayerParams": "calm_jax.sim.layer",
+    "LayerInfo": "calm_jax.sim.layer",
+    "CalmEnv": "calm_jax.sim.env", "Observation": "calm_jax.sim.env", "run_key": "calm_jax.sim.env",
+    "min_opening": "calm_jax.model.clearance",
     "Dynamics": "calm_jax.dynamics", "SingleIntegrator": "calm_jax.dynamics",
     "Unicycle": "calm_jax.dynamics", "DoubleIntegrator": "calm_jax.dynamics",
 }

@@ -28,8 +28,9 @@ EXIT_BLOCK = 50
 """Steps per block of the early-exit loop (a run stops at the first block end after done)."""
 RECORD_FIELDS = ("x_hat", "sigma_true", "sigma_star", "eps", "beta", "v_max", "level", "u",
                  "u_nom", "margin", "env", "active")
-"""Fields of :class:`calm_jax.sim.step.Control` kept per step when ``Static.record`` (with the true
-state ``x`` before the step, ``h_true`` after it and ``alive``)."""
+"""Fields of :class:`calm_jax.sim.step.Control` or its layer info kept per step when
+``Static.record`` (with the true state ``x`` before the step, ``h_true`` after it and
+``alive``)."""
 
 
 def params_finite(p: RunParams) -> jax.Array:
@@ -43,7 +44,8 @@ def params_finite(p: RunParams) -> jax.Array:
 def record(tr: Transition) -> dict:
     """The per-step record of a transition (:data:`RECORD_FIELDS`)."""
     return dict(x=tr.before.x, h_true=jnp.min(tr.h), alive=tr.alive,
-                **{k: getattr(tr.control, k) for k in RECORD_FIELDS})
+                **{k: getattr(tr.control, k) if hasattr(tr.control, k)
+                   else getattr(tr.control.info, k) for k in RECORD_FIELDS})
 
 
 def rollout(worlds: World, tables: LipschitzTables, p: RunParams, st: Static):

@@ -95,9 +95,9 @@ def update(r: RunStats, tr: Transition, world: World, st: Static) -> RunStats:
     bits = r.status | jnp.where(
         alive,
         _int(tr.reached) * status.REACHED | _int(tr.deadlocked & ~tr.reached) * status.DEADLOCK
-        | _int(h_true < 0) * status.COLLIDED | _int(~ctl.feasible) * status.INFEASIBLE
+        | _int(h_true < 0) * status.COLLIDED | _int(~ctl.info.feasible) * status.INFEASIBLE
         | _int(~tr.finite) * status.NONFINITE | _int(~ctl.covered) * status.UNCOVERED
-        | _int(ctl.beta < 100.0) * status.PERCENTILE, 0)
+        | _int(ctl.info.beta < 100.0) * status.PERCENTILE, 0)
     x = tr.before.x
     dist = safe_norm(dyn.position(x) - dyn.position(ctl.x_hat))  # (other sensors: bounded
     # by construction, calm_jax.dynamics.noise.bounded_noise)
@@ -110,17 +110,17 @@ def update(r: RunStats, tr: Transition, world: World, st: Static) -> RunStats:
         stuck=jnp.where(alive & tr.deadlocked & ~tr.reached, tr.x_new, r.stuck),
         n_steps=r.n_steps + n_alive,
         min_true_h=jnp.where(alive, jnp.minimum(r.min_true_h, h_true), r.min_true_h),
-        n_active=r.n_active + n_alive * _int(ctl.active),
+        n_active=r.n_active + n_alive * _int(ctl.info.active),
         sum_intervention=r.sum_intervention
-        + jnp.where(alive & ctl.active, safe_norm(ctl.u - ctl.u_nom), 0.0),
-        n_infeasible=r.n_infeasible + n_alive * _int(~ctl.feasible),
-        n_p1=r.n_p1 + n_alive * _int(dist > ctl.eps + p1_tol),
+        + jnp.where(alive & ctl.info.active, safe_norm(ctl.u - ctl.info.u_nom), 0.0),
+        n_infeasible=r.n_infeasible + n_alive * _int(~ctl.info.feasible),
+        n_p1=r.n_p1 + n_alive * _int(dist > ctl.info.eps + p1_tol),
         n_switches=r.n_switches + _int(tr.switched),
-        sum_beta=r.sum_beta + jnp.where(alive, ctl.beta, 0.0),
+        sum_beta=r.sum_beta + jnp.where(alive, ctl.info.beta, 0.0),
         min_traversed=jnp.where(alive & between, jnp.minimum(r.min_traversed, w_here),
                                 r.min_traversed),
         t_goal=jnp.where(alive & tr.reached, (t + 1) * st.dt, r.t_goal),
-        sum_margin=r.sum_margin + jnp.where(alive, ctl.margin, 0.0),
+        sum_margin=r.sum_margin + jnp.where(alive, ctl.info.margin, 0.0),
         soft_time=r.soft_time
         + jnp.where(tr.in_horizon, soft_time_rate(tr.s_true, world), 0.0) * st.dt,
         soft_violation=r.soft_violation

@@ -1,5 +1,5 @@
-"""One control step of one run: perceive -> nominal -> margin -> filter -> integrate ->
-supervise, on the simulation state (:class:`SimState`), returning a typed
+"""One control step of one run: perceive -> nominal -> safety layer (margin, filter) ->
+integrate -> supervise, on the simulation state (:class:`SimState`), returning a typed
 :class:`Transition` from which the running statistics (:mod:`calm_jax.sim.run_stats`) and the
 per-step records are read."""
 
@@ -9,20 +9,13 @@ import jax
 import jax.numpy as jnp
 
 from calm_jax.core import tree
-from calm_jax.core.constants import R0, R2
-from calm_jax.core.math import safe_norm, value_at_min
+from calm_jax.core.math import safe_norm
 from calm_jax.model import supervisor as sup
-from calm_jax.model.barrier import barrier_terms, clearances
-from calm_jax.model.filter.qp import safety_filter
-from calm_jax.model.lipschitz import LipschitzTables, envelope
-from calm_jax.model.margin import (
-    constraint_rows,
-    margin_coefficients,
-    robust_barrier,
-    safety_margin,
-)
-from calm_jax.model.nominal import LOOKAHEAD, nominal_control
-from calm_jax.model.perception import eps_hat, estimate
+from calm_jax.model.barrier import clearances
+from calm_jax.model.lipschitz import LipschitzTables
+from calm_jax.model.nominal import LOOKAHEAD
+from calm_jax.model.perception import estimate
+from calm_jax.sim.layer import LayerInfo, LayerParams, SafetyLayer
 from calm_jax.sim.params import RunParams, Static
 from calm_jax.worlds.route import route_point, route_progress
 from calm_jax.worlds.world import World
@@ -45,30 +38,17 @@ class SimState:
 
 @tree.pytree_dataclass
 class Control:
-    """What the controller computed at one step from the estimate (all at the true state x):
-    x_hat (n,) estimate; sigma_true () noise level at x; sigma_star () worst case over the
-    confidence ball; eps () error radius used; beta (), v_max (), level () int32 the percentile,
-    speed cap and supervisor level used; u, u_nom (m,) filtered and nominal inputs; feasible,
-    active () bool; h_hat () the supervisor's robust clearance (min_k h_k - a_k / gamma);
-    margin () the binding row's MR-CBF margin; rows_finite () bool; env (K, 3) the Lipschitz
-    constants used; covered () bool the active window covered the box (always for R0/R1)."""
+    """What the controller did at one step at the true state x: x_hat (n,) the estimate;
+    sigma_true () the noise level at x; u (m,) the filtered input; covered () bool the layer's
+    ``info.covered`` and x in the box the constants cover; info the safety layer's
+    :class:`~calm_jax.sim.layer.LayerInfo` (nominal input, eps, beta, v_max, level, margin,
+    feasibility, the Lipschitz constants used, ...)."""
 
     x_hat: jax.Array
     sigma_true: jax.Array
-    sigma_star: jax.Array
-    eps: jax.Array
-    beta: jax.Array
-    v_max: jax.Array
-    level: jax.Array
     u: jax.Array
-    u_nom: jax.Array
-    feasible: jax.Array
-    active: jax.Array
-    h_hat: jax.Array
-    margin: jax.Array
-    rows_finite: jax.Array
-    env: jax.Array
     covered: jax.Array
+    info: LayerInfo
 
 
 @tree.pytree_dataclass
@@ -104,78 +84,43 @@ def init_state(world: World, p: RunParams, st: Static, done) -> SimState:
                     s_best=jnp.zeros((), dt), t_best=i0)
 
 
-def control(key, x, level, world: World, tables: LipschitzTables, p: RunParams,
-            st: Static) -> Control:
-    """Perceive, plan, build the margin and filter at true state x.
-
-    ``world`` is this run's world; ``tables`` are stacked over worlds."""
+def perceive(key, x, world: World, p: RunParams, st: Static) -> tuple[jax.Array, jax.Array]:
+    """The estimate of true state x: the beacon-perceived position (eq. 20) and the robot's
+    other sensors; -> (x_hat (n,), sigma(x) ())."""
     dyn = st.dynamics
-    perc = p.perception
     # (each part under a named scope: calm-jax-bench --profile charges its kernels to it)
     with jax.named_scope("perception"):
-        p_hat, sigma_true = estimate(key, dyn.position(x), world, perc)
-        x_hat = dyn.estimate(jax.random.fold_in(key, 1), x, p_hat)
-        e_hat = eps_hat(p_hat, world, perc)
-    is_r2 = p.variant == R2
-    bounds = tuple(e * p.eps_scale for e in dyn.error_bounds(
-        jnp.where(p.variant == R0, perc.eps_max, e_hat)))
-    eps = bounds[0]  # the position's
-    top = p.supervisor.betas.shape[-1] - 1
-    level = jnp.where(is_r2, level, top)
-    beta = jnp.where(is_r2, p.supervisor.betas[level], 100.0)
-    v_max = p.supervisor.v_maxs[level]
-    with jax.named_scope("envelope"):
-        env, covered = envelope(tables, p.world_index, p_hat,
-                                eps + 2 * st.dt * dyn.position_rate(v_max), beta, st.window)
-        L = jnp.where(is_r2, env, tables.global_L[p.world_index])
-    with jax.named_scope("barrier"):
-        h, lfh, lgh = barrier_terms(x_hat, world, dyn)
-        a, b = margin_coefficients(L, bounds, p.gamma)
-        G, c = constraint_rows(h, lfh, lgh, a, p.gamma)
-    with jax.named_scope("nominal"):
-        u_nom = nominal_control(x_hat, world.route, v_max, p.gain, dyn)
-    with jax.named_scope("filter"):
-        res = safety_filter(u_nom, G, c, dyn.input_box(v_max), b,
-                            mask=world.obstacle_mask, working_set=st.working_set)
-    with jax.named_scope("barrier"):
-        h_hat = jnp.min(robust_barrier(h, a, p.gamma))
-        margin = value_at_min(h, safety_margin(a, b, res.u))
-        rows_finite = (jnp.all(jnp.isfinite(G)) & jnp.all(jnp.isfinite(c))
-                       & jnp.all(jnp.isfinite(b)))
-    return Control(
-        x_hat=x_hat, sigma_true=sigma_true, sigma_star=e_hat / perc.confidence, eps=eps,
-        beta=beta, v_max=v_max, level=level, u=res.u, u_nom=u_nom, feasible=res.feasible,
-        active=res.active, h_hat=h_hat, margin=margin, rows_finite=rows_finite,
-        env=L, covered=(covered | ~is_r2) & dyn.in_box(x) & dyn.in_box(x_hat))
+        p_hat, sigma_true = estimate(key, dyn.position(x), world, p.perception)
+        return dyn.estimate(jax.random.fold_in(key, 1), x, p_hat), sigma_true
 
 
-def step(s: SimState, key, world: World, tables: LipschitzTables, p: RunParams,
-         st: Static) -> tuple[SimState, Transition]:
-    """One control step of one run; -> (next state, transition)."""
+def filtered(x, x_hat, sigma_true, u_nom, state: sup.SupervisorState, world: World,
+             tables: LipschitzTables, p: RunParams, st: Static) -> Control:
+    """Nominal input u_nom (m,) through the safety layer at estimate x_hat of true state x."""
+    u, info = SafetyLayer(st).filter(state, x_hat, u_nom, LayerParams(world, tables, p))
+    return Control(x_hat=x_hat, sigma_true=sigma_true, u=u,
+                   covered=info.covered & st.dynamics.in_box(x), info=info)
+
+
+def advance(s: SimState, ctl: Control, world: World, p: RunParams, st: Static
+            ) -> tuple[SimState, Transition]:
+    """Apply the control's input from state s: integrate, advance the supervisor, and read the
+    outcome (true clearances, progress, goal, deadlock); -> (next state, transition). A done
+    run, or a step past the horizon, leaves the state as it is."""
     dyn = st.dynamics
-    t = s.t
-    ctl = control(jax.random.fold_in(key, t), s.x, s.sup.level, world, tables, p, st)
-    u = ctl.u
+    t, u = s.t, ctl.u
     with jax.named_scope("dynamics"):
         x_new = dyn.integrate(s.x, u, st.dt)
-        finite = (jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(ctl.u_nom))
-                  & ctl.rows_finite)
+        finite = (jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(ctl.info.u_nom))
+                  & ctl.info.rows_finite)
     in_horizon = t < st.n_steps  # steps past the horizon (early-exit blocks) are inert
     alive = ~s.done & in_horizon
     x_new = jnp.where(alive & finite, x_new, s.x)
 
-    with jax.named_scope("supervisor"):
-        p_hat = dyn.position(ctl.x_hat)
-        s_hat = route_progress(p_hat, world.route)
-        # odometry: the commanded step from the estimate, along the route
-        d_prog = (route_progress(dyn.position(dyn.integrate(ctl.x_hat, u, st.dt)), world.route)
-                  - s_hat)
-        new_sup, switched = sup.step(s.sup, p.supervisor,
-                                     sup.next_progress(s.sup, p.supervisor, d_prog, s_hat),
-                                     ctl.h_hat, st.dt)
-    supervised = alive & (p.variant == R2)  # R0 and R1 keep the top level
-    new_sup = tree.where(supervised, new_sup, s.sup)
-    switched = switched & supervised
+    new_sup, switched = SafetyLayer(st).supervise(s.sup, ctl.x_hat, u, ctl.info,
+                                                  LayerParams(world, None, p))
+    new_sup = tree.where(alive, new_sup, s.sup)
+    switched = switched & alive
 
     with jax.named_scope("outcome"):  # true clearances, progress, goal and deadlock
         h_all = clearances(x_new, world, dyn)
@@ -190,3 +135,15 @@ def step(s: SimState, key, world: World, tables: LipschitzTables, p: RunParams,
     return new, Transition(before=s, control=ctl, alive=alive, in_horizon=in_horizon,
                            finite=finite, x_new=x_new, h=h_all, s_true=s_true, reached=reached,
                            deadlocked=deadlocked, switched=switched)
+
+
+def step(s: SimState, key, world: World, tables: LipschitzTables, p: RunParams,
+         st: Static) -> tuple[SimState, Transition]:
+    """One control step of one run with the built-in nominal controller: perceive with
+    ``fold_in(key, t)``, the nominal input at the level's speed cap, the safety layer, then
+    :func:`advance`; -> (next state, transition)."""
+    x_hat, sigma_true = perceive(jax.random.fold_in(key, s.t), s.x, world, p, st)
+    with jax.named_scope("nominal"):
+        u_nom = SafetyLayer(st).nominal(s.sup, x_hat, LayerParams(world, tables, p))
+    return advance(s, filtered(s.x, x_hat, sigma_true, u_nom, s.sup, world, tables, p, st),
+                   world, p, st)
