@@ -1,4 +1,5 @@
-"""The per-run certificate: bit bookkeeping, and which runs each precondition voids."""
+"""The per-run certificate: bit bookkeeping, and which runs each precondition voids. Costs about
+15 s (25 s on a busier machine), nearly all in the one batched run of :data:`CASES`."""
 
 
 import numpy as np

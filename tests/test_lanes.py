@@ -1,4 +1,5 @@
-"""lanes.while_live: per instance it is a while loop; batched, it compacts the live lanes."""
+"""lanes.while_live: per instance it is a while loop; batched, it compacts the live lanes. Costs
+about 3 s."""
 
 import jax
 import jax.numpy as jnp

@@ -1,4 +1,5 @@
-"""Perception module: sound ring worst case (eq. 17-18), P2, noise model (eq. 20)."""
+"""Perception module: sound ring worst case (eq. 17-18), P2, noise model (eq. 20). Costs about
+6 s."""
 
 import jax
 import jax.numpy as jnp
@@ -7,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from calm_jax.model.perception import Perception, eps_hat, estimate, noise_sigma, sigma_star
-from calm_jax.worlds.world import gap_world, make_world
+from calm_jax.worlds.builders import gap_world, make_world
 
 
 def _perc(smin=0.02, smax=0.1, s_max=6.0, trunc=np.inf):
@@ -18,6 +19,14 @@ def _random_world(rng, n_beacons):
     beacons = rng.uniform(-6, 6, size=(n_beacons, 2))
     return make_world([(50.0, 50.0)], [1.0], beacons, (-10, -10), (10, 10), (0, 0), (1, 1),
                       [(0, 0), (1, 1)], n_beacons=8)
+
+
+@jax.jit
+def _sigma_star_and_brute(x_hat, pts, world, perc):
+    """(sigma*(x_hat), max of sigma over pts (N, 2)), jitted: the property test's examples (one
+    world shape: 8 beacon slots) share one compile."""
+    brute = jax.vmap(lambda p: noise_sigma(p, world, perc))(pts).max()
+    return sigma_star(x_hat, world, perc), brute
 
 
 @settings(max_examples=40, deadline=None)
@@ -33,8 +42,8 @@ def test_sigma_star_bounds_sigma_on_the_ball(seed, n_beacons, s_max, smax):
     r = np.sqrt(rng.uniform(0, 1, 4000)) * radius
     th = rng.uniform(0, 2 * np.pi, 4000)
     pts = np.asarray(x_hat) + np.stack([r * np.cos(th), r * np.sin(th)], -1)
-    brute = jax.vmap(lambda p: noise_sigma(p, world, perc))(jnp.asarray(pts)).max()
-    assert float(sigma_star(x_hat, world, perc)) >= float(brute) - 1e-12
+    star, brute = _sigma_star_and_brute(x_hat, jnp.asarray(pts), world, perc)
+    assert float(star) >= float(brute) - 1e-12
 
 
 def test_eps_hat_is_admissible_p2(gap):

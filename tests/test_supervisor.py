@@ -1,4 +1,5 @@
-"""Risk-aware percentile supervisor (Definition 3): invariants over random input streams."""
+"""Risk-aware percentile supervisor (Definition 3): invariants over random input streams. Costs
+about 2 s (a compile per drawn level count, 1-5)."""
 
 import jax
 import jax.numpy as jnp

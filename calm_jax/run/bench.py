@@ -215,8 +215,8 @@ def obstacle_instances(k: int, batch: int, near_max: int = OBSTACLES_NEAR, seed:
     slack's lower bound over the box is positive). Rows are constraint (6),
     ``grad h . u - b ||u|| >= -gamma h + a``, with unit gradients; the box half-width ``v`` is
     per instance. -> ``u_nom`` ``(B, 2)``, ``G`` ``(B, K, 2)``, ``c`` ``(B, K)``, ``b``
-    ``(B, K)``, ``v`` ``(B,)``. (The distribution of ``tests/test_filter.py``'s
-    ``_obstacle_instances``, which its working-set cross-check solves.)"""
+    ``(B, K)``, ``v`` ``(B,)``. (tests/test_filter.py's working-set cross-check solves
+    these too.)"""
     rng = np.random.default_rng(seed)
     v = rng.uniform(0.3, 1.5, batch)
     gamma = rng.uniform(1.0, 3.0, (batch, 1))
