@@ -15,7 +15,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from calm_jax.cli import study
+from calm_jax.cli import extras, study
 from calm_jax.config import schema
 from calm_jax.dynamics import make_dynamics
 from calm_jax.io import files
@@ -69,7 +69,7 @@ def _animate(cfg: schema.Config, res, out: Path) -> None:
         log.info("animation -> %s", path)
 
 
-@hydra.main(version_base="1.3", config_path=schema.CONF_DIR, config_name="config")
+@hydra.main(version_base="1.3", config_path=schema.CONF_PATH, config_name="config")
 def _app(cfg: DictConfig):
     if cfg.get("study") is not None:  # calm-jax +study=seeds study.n=10000 ...
         return study.study_app(cfg)
@@ -84,6 +84,7 @@ def _app(cfg: DictConfig):
 
 
 def main() -> None:
+    extras.check_hydra("calm-jax", sys.argv[1:])  # (a missing extra: one line, exit 2)
     schema.register_configs()
     runtime.setup_process()
     _app()

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import jax
 
+from calm_jax.cli import extras
 from calm_jax.io.files import check_output_dir, write_json
 from calm_jax.run import bench, runtime
 from calm_jax.run.engine import Engine
@@ -39,7 +40,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--tables", action="store_true", help="also time the Lipschitz table build")
     ap.add_argument("--compare", action="store_true",
                     help="also time cbfpy (qpax and elastiqp backends, if installed) on the "
-                         "same half-plane filters, K as --filter-k")
+                         "same half-plane filters, K as --filter-k (needs the compare extra: "
+                         "pip install 'calm-jax[compare]')")
     ap.add_argument("--obstacles", action="store_true",
                     help="also time the filter alone on obstacle instances (a robot among K "
                          f"circles, at most {bench.OBSTACLES_NEAR} of them near, the rest "
@@ -187,6 +189,8 @@ def run(a: argparse.Namespace) -> dict:
 def main(argv: list[str] | None = None) -> None:
     """``calm-jax-bench [flags]`` (``--help``)."""
     a = parser().parse_args(argv)
+    if a.compare:  # (cbfpy missing: one line naming the extra, exit 2)
+        extras.require("calm-jax-bench", "--compare", "compare")
     if a.json:
         check_output_dir(Path(a.json).parent, "calm-jax-bench")
     runtime.enable_host_devices()  # (no compilation cache: compile times are measured)

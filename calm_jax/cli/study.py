@@ -12,6 +12,7 @@ import sys
 import hydra
 from hydra.core.hydra_config import HydraConfig
 
+from calm_jax.cli import extras
 from calm_jax.config import schema
 from calm_jax.io.files import check_output_dir
 from calm_jax.run import runtime
@@ -63,10 +64,11 @@ def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     if not any(a.lstrip("+").startswith("study=") for a in argv):
         argv = ["+study=seeds", *argv]
+    extras.check_hydra("calm-jax-study", argv)  # (a missing extra: one line, exit 2)
     sys.argv = [sys.argv[0], *argv]
     schema.register_configs()
     runtime.setup_process()
-    hydra.main(version_base="1.3", config_path=schema.CONF_DIR, config_name="config")(study_app)()
+    hydra.main(version_base="1.3", config_path=schema.CONF_PATH, config_name="config")(study_app)()
 
 
 if __name__ == "__main__":

@@ -9,13 +9,33 @@ field and value.
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")
-"""The repository's ``conf/`` folder (the package is installed editable, see README)."""
+CONF_PACKAGE = "calm_jax.conf"
+"""The configs' package: the repository's top-level ``conf/``, which the build installs as
+``calm_jax.conf`` (pyproject.toml's package-dir; its ``__init__.py`` makes it a package Hydra
+reads), under an editable install and from a wheel alike."""
+
+CONF_PATH = f"pkg://{CONF_PACKAGE}"
+"""The apps' Hydra ``config_path``: the configs found through the installed package."""
+
+
+def _conf_dir() -> str:
+    """The folder :data:`CONF_PACKAGE` is read from; the repository's ``conf/`` where the
+    package is not installed (the source tree on ``PYTHONPATH``)."""
+    spec = importlib.util.find_spec(CONF_PACKAGE)
+    if spec is not None and spec.submodule_search_locations:
+        return str(Path(list(spec.submodule_search_locations)[0]).resolve())
+    return str(Path(__file__).resolve().parents[2] / "conf")
+
+
+CONF_DIR = _conf_dir()
+"""The configs' folder, for ``initialize_config_dir``: the repository's ``conf/`` under an
+editable install (``pip install -e .``), ``site-packages/calm_jax/conf`` under a wheel."""
 
 
 class ConfigError(ValueError):

@@ -13,7 +13,8 @@ jobs not yet complete are submitted.
 Parameters follow hydra-submitit-launcher's keys (``timeout_min``, ``cpus_per_task``,
 ``gpus_per_node``, ``tasks_per_node``, ``mem_gb``, ``nodes``, ``name``, ``partition``, ``qos``,
 ``comment``, ``constraint``, ``exclude``, ``gres``, ``array_parallelism``, ``setup``,
-``additional_parameters``) plus ``chunk_size``. Needs ``pip install submitit``.
+``additional_parameters``) plus ``chunk_size``. Needs the slurm extra
+(``pip install 'calm-jax[slurm]'``).
 """
 
 # no `from __future__ import annotations`: Hydra's plugin scan executes this module before
@@ -127,7 +128,13 @@ class ChunkedSubmititLauncher(BatchedLauncher):
         return out
 
     def _precompute(self, sweep, calm: list) -> None:
-        import submitit
+        try:
+            import submitit
+        except ImportError as e:  # (selected in a config file: the command line checks its own)
+            from calm_jax.cli.extras import hint
+
+            raise ImportError(hint(f"hydra/launcher=batched_submitit_{self.executor}",
+                                   "slurm")) from e
 
         from calm_jax.config import schema
 
