@@ -104,16 +104,21 @@ class CalmEnv:
                                            params.run.perception),
             v_max=lim.v_max, t=state.sim.t)
 
-    def step(self, key, state: EnvState, action, params: EnvParams
+    def step(self, key, state: EnvState, action, params: EnvParams, shield=True
              ) -> tuple[EnvState, Observation, jax.Array, jax.Array, dict]:
         """Filter the nominal ``action`` (m,) at the observed estimate, apply it, and observe
         again with ``fold_in(key, t + 1)``; -> (state, observation, reward (), done () bool,
         info: ``layer`` (:class:`LayerInfo`), ``u`` the applied input, ``h_true`` the true
-        clearance after the step [m], ``reached``, ``deadlocked``, ``collided`` () bool)."""
+        clearance after the step [m], ``reached``, ``deadlocked``, ``collided`` () bool).
+
+        ``shield`` (() bool, may be traced: one program for both) False applies the action
+        itself: the same run without the safety layer, for comparison (the layer still
+        reports what it would have done, and the run's certificate does not apply)."""
         st, world, p = self.static, params.world, params.run
         s = state.sim
         ctl = filtered(s.x, state.x_hat, state.sigma_true, jnp.asarray(action, s.x.dtype),
                        s.sup, world, params.tables, p, st)
+        ctl = ctl.replace(u=jnp.where(shield, ctl.u, ctl.info.u_nom))
         sim, tr = advance(s, ctl, world, p, st)
         stats = run_stats.update(state.stats, tr, world, st)
         x_hat, sigma = perceive(jax.random.fold_in(key, sim.t), sim.x, world, p, st)
