@@ -1,4 +1,4 @@
-# calm-jax: one run of the CALM-CBF simulator (DESIGN §5). Groups: world, robot, dynamics,
+# calm-jax: one run of the CALM-CBF simulator (docs/design.md, "Contract"). Groups: world, robot, dynamics,
 # perception, supervisor, sim, experiment. Schema: calm_jax.config.schema.Config (typos and wrong types fail here).
 defaults:
   - calm_schema

@@ -104,7 +104,7 @@ class WorldConf:
         0.5, ("closed", 1e-3, 1e3), "must be finite and in [0.001, 1000] m")
     n_pairs: int = checked(  # sampled pairs per cell (eq. 10)
         64, ("integer", 2, 4096), "must be an integer in [2, 4096]")
-    certified: bool = checked(  # raise beta = 100 to the exact per-cell supremum (DESIGN §6)
+    certified: bool = checked(  # beta = 100 raised to the exact per-cell supremum (docs/design.md)
         True, ("bool",), "must be true or false")
     table_seed: int = checked(  # key of the table sampling (deterministic per world)
         0, ("integer", 0, 2**31 - 1), "must be an integer in [0, 2^31)")

@@ -80,7 +80,7 @@ def fused_min(x, axis=None):
 
     Why: XLA on CPU hands float min/max reductions to a library call that takes no fused
     producers, so every producer is written out first; an integer reduction fuses with them
-    (docs/performance.md, "design choices")."""
+    (docs/design.md, "Performance choices")."""
     floor = jnp.iinfo(INT_OF_WIDTH[x.dtype.itemsize]).min  # maps back to a NaN
     return _from_ordered_bits(jnp.min(jnp.where(jnp.isnan(x), floor, ordered_bits(x)),
                                       axis=axis), x.dtype)

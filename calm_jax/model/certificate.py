@@ -1,10 +1,10 @@
 """The per-run safety certificate: which preconditions of the MR-CBF guarantee held.
 
-The guarantee (README, "The guarantee"): a run never leaves the safe set if every one of these
-holds. Each is one bit of a run's ``certificate`` bitmask, set when the precondition FAILED; a
-run is ``certified`` when the mask is 0. Legitimate risk-taking settings (percentile envelopes,
-untruncated noise, eps_scale < 1) are allowed and simply uncertified; settings that can only be
-mistakes (gamma dt >= 1) are rejected by :func:`calm_jax.config.validate.validate`.
+The guarantee (docs/model.md, "The guarantee"): a run never leaves the safe set if every one of
+these holds. Each is one bit of a run's ``certificate`` bitmask, set when the precondition
+FAILED; a run is ``certified`` when the mask is 0. Legitimate risk-taking settings (percentile
+envelopes, untruncated noise, eps_scale < 1) are allowed and simply uncertified; settings that
+can only be mistakes (gamma dt >= 1) are rejected by :func:`calm_jax.config.validate.validate`.
 """
 
 from __future__ import annotations

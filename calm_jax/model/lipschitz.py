@@ -41,8 +41,8 @@ class LipschitzTables:
     B of block 0, then block 1, ...). slopes (nx, ny, N, K, 3J): per-cell slope sets sorted
     ascending along the N pairs (R2), that axis before the obstacles' so that the two order
     statistics the envelope reads are two contiguous (K, 3J) blocks per cell (with N last,
-    each of the K * 3J pairs of values would be a cache line of its own; docs/performance.md).
-    origin (2,), cell (): the grid's lower corner and cell size.
+    each of the K * 3J pairs of values would be a cache line of its own; docs/design.md,
+    "Performance choices"). origin (2,), cell (): the grid's lower corner and cell size.
     """
 
     global_L: jax.Array
@@ -107,8 +107,8 @@ def _extra_uniforms(key, shape, dyn: Dynamics):
 
 RANK_SORT_MAX = 32
 """Slope sets up to this size are sorted by ranking (O(N^2) compares, vectorised), which beats
-``jnp.sort``'s O(N log N) on CPU while N is small (docs/performance.md); larger ones use
-``jnp.sort``."""
+``jnp.sort``'s O(N log N) on CPU while N is small (docs/design.md, "Performance choices");
+larger ones use ``jnp.sort``."""
 
 
 def _sort_rows(s):

@@ -39,7 +39,8 @@ def safety_margin(a, b, u):
 def robust_barrier(h, a, gamma):
     """h(x_hat) - a / gamma: the barrier value beyond the standstill margin, (K,).
 
-    This is what the supervisor reads as its clearance h_hat (DESIGN §6: raw h(x_hat) is never
-    below h_rel where the margin stops the robot, so relax would never fire).
+    This is what the supervisor reads as its clearance h_hat (docs/design.md, 'Supervisor':
+    raw h(x_hat) is never below h_rel where the margin stops the robot, so relax would never
+    fire).
     """
     return h - a / gamma

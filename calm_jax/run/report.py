@@ -1,6 +1,6 @@
-"""A job's metrics as written to ``metrics.json`` (DESIGN §5): the per-run metric keys, the
-conversion of a batch's arrays to Python values, the summary over a job's seeds and the fields
-that identify a job (host-side, plain Python and numpy)."""
+"""A job's metrics as written to ``metrics.json`` (docs/design.md, 'Metrics'): the per-run
+metric keys, the conversion of a batch's arrays to Python values, the summary over a job's seeds
+and the fields that identify a job (host-side, plain Python and numpy)."""
 
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ from calm_jax.run.intervals import wilson_interval
 METRIC_KEYS = ("reached_goal", "collided", "min_true_h", "c_eff", "cbf_active_frac",
                "mean_intervention", "t_goal", "n_switches", "mean_beta", "infeasible_steps",
                "p1_violation_frac", "certified")
-"""The per-run metrics of DESIGN §5 and ``certified`` (plus identifying fields added per job, and
-``certificate``: the names of the guarantee's preconditions that failed)."""
+"""The per-run metrics (docs/design.md, 'Metrics') and ``certified`` (plus identifying fields
+added per job, and ``certificate``: the names of the guarantee's preconditions that failed)."""
 PROPORTIONS = ("reached_goal", "collided", "certified")
 """Boolean metrics: their seed summary is a rate with a Wilson interval."""
 EXTRA_KEYS = ("final_progress", "mean_margin")
@@ -50,7 +50,8 @@ def identifying_fields(cfg: schema.Config) -> dict:
 
 
 def run_metrics(m: dict, i: int) -> dict:
-    """Python metrics of run i of a batch (DESIGN §5 keys, the certificate, status names)."""
+    """Python metrics of run i of a batch (the keys of docs/design.md, 'Metrics', the
+    certificate, status names)."""
     out = {k: to_python(m[k][i]) for k in METRIC_KEYS}
     out["certificate"] = failed_names(m["certificate"][i])
     out["status"] = status_names(int(m["status"][i]))

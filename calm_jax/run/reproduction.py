@@ -403,10 +403,11 @@ def report_text(rep: Reproduction, table_texts: list[str], figure_stems: list[tu
     report = ["# calm-jax reproduction of CALM-CBF (E1-E3) and the robots (E4)", "",
               f"{len(jobs)} jobs ({counts}) in one batched call: {rep.compiles} compilation(s), "
               f"{run_s:.1f} s for the runs, "
-              f"{total:.1f} s in all. Paper values are shown beside ours; see README "
-              "'Reproduction' for how our model differs.", ""]
+              f"{total:.1f} s in all. Paper values are shown beside ours; see "
+              "docs/reproduction.md for how our model differs.", ""]
     ok = [m for m in rep.metrics if "certified" in m]
-    report += [f"Certificates (README 'Certificates'): {sum(m['certified'] for m in ok)} of "
+    n_cert = sum(m["certified"] for m in ok)
+    report += [f"Certificates (docs/model.md, 'Certificates'): {n_cert} of "
                f"{len(ok)} runs certified. The defaults use untruncated Gaussian noise "
                "(`noise_truncated` fails), and R2's lower levels read percentile envelopes "
                "(`beta_100` fails): these runs take the paper's risks, outside the guarantee.",

@@ -36,8 +36,8 @@ def enable_host_devices(n: int | None = None) -> int:
     """Split the CPU into ``n`` host devices (``$CALM_JAX_HOST_DEVICES``, default one per core;
     ``off`` or 1 keeps one; rounded down to a power of two, which divides the sweeps' padded
     batch sizes), so :func:`.sharding.shard_runs` spreads every batch over the cores: XLA's
-    CPU backend runs most of a batched rollout on one thread otherwise (docs/performance.md).
-    Results agree with one device up to last-bit rounding
+    CPU backend runs most of a batched rollout on one thread otherwise (docs/design.md,
+    "Performance choices"). Results agree with one device up to last-bit rounding
     (``tests/test_sharding.py``).
 
     It sets ``XLA_FLAGS``, so it must run before JAX's backend starts (the command-line tools

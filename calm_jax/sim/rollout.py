@@ -110,8 +110,8 @@ def batch_rollout(st: Static):
     end when its own runs are done).
 
     A block of ``k > 1`` whole tiles (``st.tile`` runs, split like the batch) is scanned tile by
-    tile (each tile vmapped): its working set then stays in cache (docs/performance.md) and
-    each tile stops as soon as its own runs are done.
+    tile (each tile vmapped): its working set then stays in cache (docs/design.md,
+    "Performance choices") and each tile stops as soon as its own runs are done.
     Tile j holds runs j, j + k, j + 2k, ... of the block. Results do not depend on the tiling
     or the split."""
 

@@ -1,7 +1,7 @@
 """Running statistics of a run (what the metrics reduce), updated from each step's
-:class:`calm_jax.sim.step.Transition`, and the per-run metrics (DESIGN §5) and certificate they
-give at the end. Adding a metric: a field here, its update in :func:`update` and its value in
-:func:`metrics`."""
+:class:`calm_jax.sim.step.Transition`, and the per-run metrics (docs/design.md, 'Metrics') and
+certificate they give at the end. Adding a metric: a field here, its update in :func:`update`
+and its value in :func:`metrics`."""
 
 from __future__ import annotations
 
@@ -154,7 +154,8 @@ def certificate(r: RunStats, p: RunParams, st: Static) -> jax.Array:
 
 
 def metrics(r: RunStats, s: SimState, world: World, p: RunParams, st: Static) -> dict:
-    """Per-run metrics (DESIGN §5 keys) from the final statistics and state; array-valued."""
+    """Per-run metrics (docs/design.md, 'Metrics') from the final statistics and state;
+    array-valued."""
     dyn = st.dynamics
     reached = (r.status & status.REACHED) > 0
     h_all = clearances(s.x, world, dyn)

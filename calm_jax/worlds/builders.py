@@ -20,7 +20,7 @@ from calm_jax.worlds.polyline import point_polyline_distance
 from calm_jax.worlds.world import World, narrowest_opening
 
 GAP_WIDTHS = (2.50, 2.35, 2.20, 2.05, 1.90, 1.75)
-"""Gap world openings, widest first (DESIGN §2)."""
+"""Gap world openings, widest first (docs/design.md, 'Worlds')."""
 
 _FAR = 1.0e4  # where padded obstacles and beacons are parked
 
@@ -146,8 +146,9 @@ def gap_world(obstacle_radius: float = 1.0, spacing: float = 4.0) -> World:
 
     Opening i (i = 1..6) is centred at x = i * spacing, between two circles of radius
     ``obstacle_radius`` whose facing sides are w_i apart. Start (0, 0), goal (7 * spacing, 0).
-    Beacons (write-up in README "Model"): a dense pair around each of openings 1-5 gives good
-    estimates there (sigma near sigma_min); opening 6 and the start area are poorly covered.
+    Beacons (write-up in docs/model.md, "Worlds"): a pair beside each of openings 2-5 gives
+    good estimates there (sigma near sigma_min); one beacon sits past opening 6, off the route,
+    so opening 1, opening 6 and the start area are poorly covered.
     """
     centers, radii = [], []
     for i, w in enumerate(GAP_WIDTHS, start=1):

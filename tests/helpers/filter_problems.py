@@ -99,9 +99,9 @@ def random_instance(rng, cone, k_max=K_MAX, degenerate=True):
 
 
 def clustered_instances(rng, n, cone):
-    """Held-out instances where many rows are nearly active (DESIGN section 4): a robot at the
-    origin in a ring of obstacles at clearances 0.05-0.6 m, or in a channel lined on both sides,
-    K in {6, 12, 24, 48, 64}, padded to K_CLUSTER rows; rows (6):
+    """Held-out instances where many rows are nearly active (docs/design.md, "Filter"): a
+    robot at the origin in a ring of obstacles at clearances 0.05-0.6 m, or in a channel lined
+    on both sides, K in {6, 12, 24, 48, 64}, padded to K_CLUSTER rows; rows (6):
     grad h . u - b ||u|| >= -gamma h + a. -> n instances (G (K_CLUSTER, 2), v ())."""
     out = []
     for m in range(n):

@@ -1,7 +1,7 @@
 """The MR-CBF safety filter: a 2-D second-order-cone QP solved exactly by KKT enumeration on
 a working set of rows.
 
-Problem (DESIGN.md section 4)::
+Problem (docs/design.md, 'Filter'; docs/filter.md)::
 
     minimise ||u - u_nom||^2  over u in R^2
     s.t.     G_k . u - b_k ||u|| >= c_k     for every unmasked row k   (b_k >= 0)
@@ -52,12 +52,12 @@ the first included, runs only on the instances that still need it). If the relax
 is infeasible, so is the full problem.
 
 **Infeasible problems** return the exact minimiser of the worst raw violation
-``max_k (c_k - G_k . u + b_k ||u||)`` over the box (DESIGN section 4), again on a working set
-with the same relaxation argument. Its epigraph is convex in ``(u, t)``, so the minimiser has at
-most three active pieces among rows, box faces and the apex, and the candidates are closed
-forms too: the box corners ``(lo_0 or hi_0, lo_1 or hi_1)``, ``u = 0``, one row's minimum along
-each box face, two rows equal on a face, two rows equal where their gradients balance (a
-quadratic in the weight), and three rows equal.
+``max_k (c_k - G_k . u + b_k ||u||)`` over the box (docs/design.md, 'Filter'), again on a
+working set with the same relaxation argument. Its epigraph is convex in ``(u, t)``, so the
+minimiser has at most three active pieces among rows, box faces and the apex, and the
+candidates are closed forms too: the box corners ``(lo_0 or hi_0, lo_1 or hi_1)``, ``u = 0``,
+one row's minimum along each box face, two rows equal on a face, two rows equal where their
+gradients balance (a quadratic in the weight), and three rows equal.
 
 Derivatives (``jax.grad`` through the result) are those of the winning closed form (for a
 projection, the implicit-function derivative of its multiplier); the working-set rounds run on
@@ -91,7 +91,7 @@ most two pieces are active at a 2-D optimum."""
 MINMAX_ROWS = 4
 """Fewest rows in a min-max working set (else the QP's ``k``): at most three pieces are active
 at the min-max point, and a fourth row makes room for an incoming one (fewer rows would need
-more rounds; docs/performance.md)."""
+more rounds; docs/design.md, "Performance choices")."""
 NORM_BOUNDS = ("exact", "conservative")
 
 _SQRT2 = math.sqrt(2.0)
