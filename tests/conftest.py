@@ -10,10 +10,10 @@ import tempfile
 from pathlib import Path
 
 os.environ.setdefault("MPLBACKEND", "Agg")
-# One persistent XLA cache per test session, fresh (as on a CI machine) and shared by every
-# calm-jax subprocess the tests start, so a program compiled by one sweep is loaded by the next;
-# the user's ~/.cache/calm_jax is left alone (this process keeps JAX's in-memory caches only).
-# CALM_JAX_CACHE set by the caller wins (e.g. a folder kept between runs).
+# One persistent XLA cache per test session, fresh (as on a CI machine) and shared by the two
+# xdist workers and every calm-jax subprocess the tests start, so a program compiled by one
+# is loaded by the next; the user's ~/.cache/calm_jax is left alone. CALM_JAX_CACHE set by the
+# caller wins (e.g. a folder kept between runs, or "off").
 if "CALM_JAX_CACHE" not in os.environ:
     os.environ["CALM_JAX_CACHE"] = tempfile.mkdtemp(prefix="calm_jax_tests_xla_")
     atexit.register(shutil.rmtree, os.environ["CALM_JAX_CACHE"], True)
@@ -27,11 +27,15 @@ import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+from calm_jax.run import runtime  # noqa: E402
+
+runtime.enable_compilation_cache(os.environ["CALM_JAX_CACHE"])
 
 
-COSTLIEST_FIRST = ("test_filter.py", "test_rollout.py", "test_diff.py", "test_hydra.py",
-                   "test_resume.py", "test_bench.py", "test_guarantee.py", "test_filter_box.py",
-                   "test_sweepers.py", "test_sharding.py", "test_study.py", "test_fuzz_config.py")
+COSTLIEST_FIRST = ("test_rollout.py", "test_diff.py", "test_bench.py", "test_filter.py",
+                   "test_env.py", "test_resume.py", "test_hydra.py", "test_guarantee.py",
+                   "test_filter_box.py", "test_docs.py", "test_sweepers.py", "test_study.py",
+                   "test_sharding.py", "test_fuzz_config.py", "test_certificate.py")
 """Test files by their cost, costliest first (from the durations of a full run); the others
 follow in collection order."""
 
@@ -47,7 +51,7 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture(autouse=True)
 def _keep_the_sessions_process_state(monkeypatch):
     """A test that runs a command-line tool in-process (reproduce.main, bench.main, ...) leaves
-    this process as it was: no persistent cache switched on mid-session, XLA_FLAGS restored."""
+    this process as it was: the session's compilation cache, XLA_FLAGS restored."""
     from calm_jax.run import runtime
 
     monkeypatch.setattr(runtime, "setup_process", lambda: None)

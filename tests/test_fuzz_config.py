@@ -1,6 +1,10 @@
 """Hostile input: fuzzed configs and worlds give a clear error naming the field, never a crash;
 a run poisoned inside the jitted rollout is flagged and leaves its batch alone.
 
+Cost (2 cores, otherwise idle): about 24 s: the poisoned batch's rollout compile ~11 s (a module
+fixture), the console script ~2 s, the property tests ~8 s (validate and numpy only: their
+drawn shapes compile nothing but a few tiny array conversions, ~0.3 s in all).
+
 ``validate`` must return or raise ConfigError whose every problem reads "field = value: why"
 (field a dotted config field, value that field's value); ``make_world`` must raise ValueError
 naming the argument ("world.<name>..."); the CLI exits 2 with one line per problem.
@@ -27,7 +31,8 @@ from calm_jax.model.status import NONFINITE as STATUS_NONFINITE
 from calm_jax.run import engine
 from calm_jax.run.report import run_metrics
 from calm_jax.sim.rollout import batch_rollout
-from calm_jax.worlds.world import geometry_problems, make_world
+from calm_jax.worlds.builders import make_world
+from calm_jax.worlds.world import geometry_problems
 
 SECTIONS = ("world", "robot", "perception", "supervisor", "sim")
 FIELDS = {f"{sec}.{f.name}": str(f.type) for sec in SECTIONS
@@ -247,6 +252,7 @@ def _one_error_line(err: str, needle: str) -> None:
     assert len(lines) == 1 and needle in lines[0], err
 
 
+@pytest.mark.subprocess
 def test_console_script_bad_value_exits_2_with_one_line(tmp_path):
     """The installed ``calm-jax`` itself: exit 2, one line, no traceback, nothing written."""
     p = subprocess.run([CLI, "sim.horizon=nan", "seed=0", f"hydra.run.dir={tmp_path}"],

@@ -3,9 +3,14 @@ robot's true state enters h < 0 in random cluttered worlds.
 
 No discretisation tolerance is needed: h_k(p) = ||p - c_k|| - R_k is convex, so
 h(x + dt u) >= h(x) + dt grad h(x).u >= (1 - gamma dt) h(x) >= 0 whenever the true state
-satisfies the CBF condition (gamma dt = 0.02 < 1)."""
+satisfies the CBF condition (gamma dt = 0.02 < 1).
+
+Cost (2 cores, otherwise idle): about 33 s: the certified-runs property test ~20 s (3 examples of
+25 runs, one rollout compile, the 13 worlds' tables built once), the small study ~12 s; the
+2100-rollout study is ``slow`` (excluded by default)."""
 
 import dataclasses
+import functools
 import math
 
 import pytest
@@ -66,6 +71,14 @@ def _anchor():
         "supervisor.v_maxs": [2.0] * 4, "sim.horizon": _HORIZON, "world.n_pairs": 16})
 
 
+@functools.cache
+def _engine() -> engine.Engine:
+    """One engine for every example: the 13 worlds' tables (a world per start: the start is
+    part of its config) are built by the first example and kept (its table cache), as a
+    tuning loop keeps them; the compiled rollout is shared in any case (one signature)."""
+    return engine.Engine()
+
+
 @st.composite
 def _valid_config(draw):
     sigma_max = draw(st.floats(0.02, 0.2))
@@ -99,7 +112,7 @@ def test_certified_runs_never_collide(drawn):
     cfgs = [_anchor()] + [validate(schema.replace(c, **{"world.name": places[i % 12][0],
                                                       "world.start": places[i % 12][1]}))
                           for i, c in enumerate(drawn)]
-    results = engine.run_configs(cfgs)
+    results = engine.run_configs(cfgs, engine=_engine())
     rows = [r.metrics for r in results]
     assert all(r.error is None for r in results)
     certified = [m for m in rows if m["certified"]]

@@ -1,7 +1,15 @@
 """Hydra integration: composition, the batched launcher, the calm sweeper, experiments.
 
-The three real sweeps (batched, basic launcher, one invalid job) run once, one after the other, as
-subprocesses of the ``calm-jax`` console script with a 1 s horizon (module fixture ``sweeps``).
+Three real sweeps, 1 s horizon: the session's reference sweep (``reference_sweep``: the installed
+``calm-jax -m`` with the batched launcher, a subprocess shared with tests/test_resume.py and
+tests/test_sweepers.py), and two multiruns in this process as the console script runs them
+(tests/helpers/sweeps.py): Hydra's basic launcher (bit-identical to the reference) and a sweep
+with an invalid job. Hydra's integration suite and the plugin scan start fresh Pythons.
+
+Cost (2 cores, otherwise idle): about 65 s: the reference sweep ~16 s (one compile of the
+batched rollout; loaded from the session's XLA cache where another file ran it first), the
+in-process sweeps ~13 s each (one rollout compile each), Hydra's integration suite ~15 s
+(a fresh Python per test), the e2 design ~4 s, the rest ~1 s.
 """
 
 import copy
@@ -9,12 +17,12 @@ import csv
 import importlib
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from helpers.sweeps import console_run
 from hydra import compose, initialize_config_dir, version
 from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
 from hydra.core.override_parser.overrides_parser import OverridesParser
@@ -34,11 +42,9 @@ from calm_jax.run.report import METRIC_KEYS
 
 REPO = Path(__file__).resolve().parent.parent
 CONF = str(REPO / "conf")
-CLI = shutil.which("calm-jax") or str(Path(sys.executable).parent / "calm-jax")
 FAST = ["sim.horizon=1.0"]
 SWEEP = ["robot=r0,r1,r2", "seed=0,1"]
 METRICS_KEYS = set(METRIC_KEYS) | {"world", "robot", "seed"}
-TIMEOUT = 300
 
 
 def CalmSweeper(**kw):  # noqa: N802
@@ -161,33 +167,25 @@ def test_e2_design_has_32_jobs_and_one_invalid():
     assert "supervisor.eta_rel = 0.05" in errors["supervisor.eta_rel=0.05"]
 
 
-# -- real sweeps through the console ---------------------------------------------------------
+# -- real sweeps ------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def sweeps(tmp_path_factory, reference_sweep):
-    """The session's batched reference sweep and two more multiruns of calm-jax (the basic
-    launcher; a sweep with an invalid job): -> {name: (sweep dir, CompletedProcess)}."""
-    root = tmp_path_factory.mktemp("sweeps")
-    specs = {
-        "basic": SWEEP + FAST + ["hydra/launcher=basic"],
-        "invalid": ["perception.sigma_min=0.02,0.5,0.02", "seeds=2"] + FAST,
-    }
-    out = {"batched": reference_sweep}
-    for name, args in specs.items():
-        d = root / name
-        out[name] = (d, subprocess.run(
-            [CLI, "-m", *args, f"hydra.sweep.dir={d}"], cwd=root, text=True,
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, timeout=TIMEOUT))
-    return out
+def _sweep(run_app, capsys, d: Path, *args: str):
+    """``calm-jax -m *args`` into d, in this process as the console script runs it (float32, a
+    fresh rollout cache: its compilations are a fresh process's)."""
+    d.parent.mkdir(parents=True, exist_ok=True)
+    return console_run(run_app, capsys, "-m", *args, f"hydra.sweep.dir={d}", cwd=d.parent)
 
 
 def _metrics(d: Path, n: int) -> list[dict]:
     return [json.loads((d / str(i) / "metrics.json").read_text()) for i in range(n)]
 
 
-def test_batched_multirun(sweeps):
-    d, p = sweeps["batched"]
+@pytest.mark.subprocess
+def test_batched_multirun(reference_sweep):
+    """The session's reference sweep: the installed ``calm-jax -m`` with the batched launcher
+    (a subprocess, shared with tests/test_resume.py and tests/test_sweepers.py)."""
+    d, p = reference_sweep
     assert p.returncode == 0, p.stdout
     for i in range(6):
         assert (d / str(i) / ".hydra" / "config.yaml").is_file()
@@ -209,17 +207,24 @@ def test_batched_multirun(sweeps):
     assert "was not used" not in p.stdout
 
 
-def test_basic_launcher_gives_identical_metrics(sweeps):
-    d, p = sweeps["basic"]
+@pytest.mark.subprocess  # (the reference sweep it compares with)
+def test_basic_launcher_gives_identical_metrics(run_app, capsys, tmp_path, reference_sweep):
+    """Hydra's basic launcher (in-process, one job at a time) gives the metrics of the batched
+    reference sweep (the console script's), bit for bit."""
+    d = tmp_path / "basic"
+    p = _sweep(run_app, capsys, d, *SWEEP, *FAST, "hydra/launcher=basic")
     assert p.returncode == 0, p.stdout
     assert not (d / "summary.csv").exists()
-    assert _metrics(d, 6) == _metrics(sweeps["batched"][0], 6)  # bit-identical floats
+    assert reference_sweep[1].returncode == 0, reference_sweep[1].stdout
+    assert _metrics(d, 6) == _metrics(reference_sweep[0], 6)  # bit-identical floats
 
 
-def test_invalid_job_fails_alone(sweeps):
+def test_invalid_job_fails_alone(run_app, capsys, tmp_path):
     """sigma_min = 0.5 > sigma_max = 0.1 fails that job only; jobs 0 and 2 are the same job
-    (both still precomputed, one compilation); seeds=2 puts seed means in summary.csv."""
-    d, p = sweeps["invalid"]
+    (both still precomputed, one compilation); seeds=2 puts seed means in summary.csv.
+    (In-process: the exit code is Hydra's, the output the app's stdout and stderr.)"""
+    d = tmp_path / "invalid"
+    p = _sweep(run_app, capsys, d, "perception.sigma_min=0.02,0.5,0.02", "seeds=2", *FAST)
     assert p.returncode != 0
     assert "perception.sigma_min = 0.5" in p.stdout
     assert not (d / "1" / "metrics.json").exists()
@@ -294,12 +299,16 @@ class TestCalmSweeperBatches(BatchedSweeperTestSuite):
     "task_launcher_cfg, extra_flags", [({}, ["-m", "hydra/launcher=batched"])]
 )
 class TestBatchedLauncherIntegration(IntegrationTestSuite):
-    pass
+    """Hydra's integration suite: each test runs a generated app in a fresh Python, which
+    finds the launcher as an installed plugin."""
+
+    pytestmark = [pytest.mark.subprocess]
 
 
 # -- discovery ---------------------------------------------------------------------------------
 
 
+@pytest.mark.subprocess
 def test_plugins_discovered_after_install(tmp_path):
     """From outside the repo, Hydra finds both plugins, and scanning imports no jax and, of
     calm_jax, only its jax-free hand-off, provenance and results modules (the plugin modules

@@ -1,6 +1,8 @@
 """The batched launcher's resume markers as pure functions of a job folder (no Hydra, no jax):
 a marker written after the job's files makes the folder complete for that key only, and only
 while every file it vouches for is unchanged; unmark drops it and a killed writer's temp files.
+
+Cost: about 1 s (one fresh Python: the plugin modules' import set).
 """
 
 import json
@@ -166,6 +168,7 @@ def test_marker_is_written_atomically(tmp_path, monkeypatch):
     assert markers.stored_metrics(tmp_path, KEY, record=False, code=CODE) is None
 
 
+@pytest.mark.subprocess
 def test_plugin_modules_import_no_jax():
     """markers and summary run in Hydra's plugin scan: importing them must not start jax."""
     import subprocess

@@ -1,9 +1,15 @@
 """Resume and skip in the batched launcher: an interrupted sweep loses nothing.
 
-Every sweep is the same 6-job multirun of the ``calm-jax`` console script (1 s horizon), run as
-a subprocess. A reference sweep runs once (module fixture); the other tests copy its folder or
-start their own and compare every ``metrics.json`` with it (the run is deterministic, so equal
-means bit-identical floats).
+Every sweep is the same 6-job multirun (1 s horizon). The session's reference sweep
+(``reference_sweep``, the ``calm-jax`` console script) runs once; the other tests copy its folder
+or start their own and compare every ``metrics.json`` with it (the run is deterministic, so equal
+means bit-identical floats). The console script runs what needs a process of its own: the
+sweeps that are killed (SIGKILL) and interrupted (SIGINT), the edited copy of the code, and
+``rerun=true`` (the reference's program, loaded from the session's XLA cache); the other reruns
+run in this process as the console script runs them (tests/helpers/sweeps.py).
+
+Cost (2 cores, otherwise idle): about 75 s: the reference sweep ~18 s (where no other file ran
+it first), the interrupted sweep ~25 s (three sweeps), the others ~7-13 s each.
 """
 
 import csv
@@ -18,6 +24,7 @@ from pathlib import Path
 
 import pytest
 from conftest import REFERENCE_SWEEP
+from helpers.sweeps import console_run
 
 from calm_jax.run.report import METRIC_KEYS
 
@@ -30,9 +37,18 @@ TIMEOUT = 300
 
 
 def _sweep(d: Path, *extra: str, env=None) -> subprocess.CompletedProcess:
+    """The sweep into d by the installed console script (a subprocess)."""
     return subprocess.run([CLI, "-m", *ARGS, f"hydra.sweep.dir={d}", *extra], cwd=d.parent,
                           text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                           timeout=TIMEOUT, env=env)
+
+
+def _sweep_here(run_app, capsys, d: Path, *extra: str, fresh_compiles: bool = True):
+    """The same sweep run in this process as the console script runs it (float32; by default
+    a fresh rollout cache, so its compilations are a fresh process's): -> its exit code and
+    output (``.returncode``, ``.stdout``)."""
+    return console_run(run_app, capsys, "-m", *ARGS, f"hydra.sweep.dir={d}", *extra,
+                       cwd=d.parent, fresh_compiles=fresh_compiles)
 
 
 def _metrics(d: Path) -> dict[int, dict]:
@@ -67,14 +83,16 @@ def _copy(reference, tmp_path: Path, name: str) -> Path:
     return d
 
 
-def test_rerun_skips_complete_jobs_and_recomputes_the_others(reference, tmp_path):
+@pytest.mark.subprocess  # (the reference sweep; the rerun runs in-process)
+def test_rerun_skips_complete_jobs_and_recomputes_the_others(reference, tmp_path, run_app,
+                                                              capsys):
     d = _copy(reference, tmp_path, "a")
     for i in (1, 4):
         (d / str(i) / "metrics.json").unlink()
         (d / str(i) / MARKER).unlink()
     kept = [0, 2, 3, 5]
     before = _mtimes(d, kept)
-    p = _sweep(d)
+    p = _sweep_here(run_app, capsys, d)
     assert p.returncode == 0, p.stdout
     assert "4 of 6 jobs already complete, skipped" in p.stdout
     for i in kept:
@@ -92,16 +110,20 @@ def test_rerun_skips_complete_jobs_and_recomputes_the_others(reference, tmp_path
         assert r["robot"] == reference[1][i]["robot"]
 
 
-def test_complete_sweep_is_skipped_and_rerun_true_recomputes_everything(reference, tmp_path):
+@pytest.mark.subprocess  # (the reference sweep, and rerun=true by the console script)
+def test_complete_sweep_is_skipped_and_rerun_true_recomputes_everything(reference, tmp_path,
+                                                                        run_app, capsys):
     d = _copy(reference, tmp_path, "c")
     before = _mtimes(d, range(N_JOBS))
-    p = _sweep(d)
+    p = _sweep_here(run_app, capsys, d)
     assert p.returncode == 0, p.stdout
     assert "6 of 6 jobs already complete, skipped" in p.stdout
     assert "0 compilations of the batched rollout" in p.stdout
     assert _mtimes(d, range(N_JOBS)) == before
     assert len(_summary(d)) == N_JOBS
 
+    # (the console script: its one compilation is the reference's program, which it loads from
+    # the session's XLA cache; in-process it would be compiled anew, ~2x the time)
     p = _sweep(d, "hydra.launcher.rerun=true")
     assert p.returncode == 0, p.stdout
     assert "already complete" not in p.stdout
@@ -111,10 +133,12 @@ def test_complete_sweep_is_skipped_and_rerun_true_recomputes_everything(referenc
     assert _metrics(d) == reference[1]
 
 
+@pytest.mark.subprocess
 def test_a_code_change_recomputes_complete_jobs(reference, tmp_path):
     """The marker records the code's identity: the same sweep run by an edited copy of
     calm_jax (first on PYTHONPATH) recomputes every complete job, to the same metrics (the
-    edit is a comment), and its markers name the other sources."""
+    edit is a comment), and its markers name the other sources. (A console script: which
+    sources a process imported is the process's own.)"""
     repo = Path(__file__).resolve().parent.parent
     src = tmp_path / "src"
     shutil.copytree(repo / "calm_jax", src / "calm_jax",
@@ -171,14 +195,22 @@ def _interrupt(d: Path, log: Path, sig: int, trigger, mid_sweep, attempts: int =
     raise AssertionError(f"the signal never landed mid-sweep in {attempts} attempts:\n{out}")
 
 
+_SIGINT_DEFAULT_EXEC = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+                        "os.execv(sys.argv[1], sys.argv[1:])")
+"""A Python that sets SIGINT to its default, then becomes the command in its arguments (the
+same process: the signals sent to it reach that command, which keeps the default). Not
+``preexec_fn``: that forks this process, whose JAX threads may be running, and runs Python
+in the child before exec."""
+
+
 def _interrupt_once(d: Path, log: Path, sig: int, trigger) -> tuple[str, bool]:
     """One attempt of :func:`_interrupt`; -> (its output, whether the signal landed)."""
     with open(log, "w") as f:
         # (the child takes Ctrl-C as a terminal user's sweep would, even where this test runs
         # as a background job, whose children inherit SIGINT ignored)
-        proc = subprocess.Popen([CLI, "-m", *ARGS, f"hydra.sweep.dir={d}"], cwd=d.parent,
-                                stdout=f, stderr=subprocess.STDOUT,
-                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        proc = subprocess.Popen([sys.executable, "-c", _SIGINT_DEFAULT_EXEC, CLI, "-m", *ARGS,
+                                 f"hydra.sweep.dir={d}"], cwd=d.parent,
+                                stdout=f, stderr=subprocess.STDOUT)
         try:
             deadline = time.monotonic() + TIMEOUT
             sent = False
@@ -195,9 +227,12 @@ def _interrupt_once(d: Path, log: Path, sig: int, trigger) -> tuple[str, bool]:
     return log.read_text(), sent and rc != 0
 
 
-def test_interrupted_sweep_resumes_to_the_same_results(reference, tmp_path):
+@pytest.mark.subprocess
+def test_interrupted_sweep_resumes_to_the_same_results(reference, tmp_path, run_app, capsys):
     """kill -9 as soon as the first metrics.json lands; rerun, Ctrl-C (SIGINT) as soon as
-    that rerun completes a job; rerun to completion: every job equals the reference."""
+    that rerun completes a job (both real console-script processes, really signalled); rerun
+    to completion (in-process: what it resumes from is on disk): every job equals the
+    reference."""
     d = tmp_path / "interrupted"
     _interrupt(d, tmp_path / "kill.log", signal.SIGKILL,
                lambda: any(d.glob("*/metrics.json")),
@@ -215,7 +250,7 @@ def test_interrupted_sweep_resumes_to_the_same_results(reference, tmp_path):
     n_marked = _assert_no_partial_results(d)
     assert len(marked) < n_marked < N_JOBS, (marked, n_marked)
 
-    p = _sweep(d)
+    p = _sweep_here(run_app, capsys, d, fresh_compiles=False)  # (counts no compilation)
     assert p.returncode == 0, p.stdout
     assert f"{n_marked} of 6 jobs already complete, skipped" in p.stdout
     assert _assert_no_partial_results(d) == N_JOBS

@@ -1,7 +1,7 @@
 """The batched rollout: smoke checks for every scenario, determinism across batching, one
-compilation per static shape, and the paper's qualitative Gap-world result. Eight compiles of
+compilation per static shape, and the paper's qualitative Gap-world result. Seven compiles of
 the rollout, each for a property that needs its own program (a batch size, a horizon, early
-exit or tiling): about 80 s on one core."""
+exit or tiling): about 70 s on one core."""
 
 import math
 
@@ -68,8 +68,9 @@ def test_metrics_are_bit_identical_alone_and_in_a_batch_of_64():
     batch[37] = _cfg(**base, seed=5, **{"robot.name": "r2"})
     inside = engine.run_configs(batch)[37].metrics
     assert alone == inside
-    # the same run as one row of a vectorised seed axis (seeds 3..6) of another job
-    job = engine.run_configs([_cfg(**base, seed=3, seeds=4, **{"robot.name": "r2"})])[0]
+    # the same run as one row of a vectorised seed axis (seeds 3..66) of another job (a batch
+    # of 64 again: the program above)
+    job = engine.run_configs([_cfg(**base, seed=3, seeds=64, **{"robot.name": "r2"})])[0]
     row = job.metrics["seeds"][2]
     assert row == {k: alone[k] for k in row}
 

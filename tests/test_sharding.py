@@ -1,40 +1,59 @@
 """The batch axis sharded across several (host) devices gives the unsharded results (up to the
 last bit of rounding: XLA's CPU code may contract a * b + c differently for another per-device
-batch shape; seen only in final_progress)."""
+batch shape; seen only in final_progress).
+
+Four host devices need a fresh Python (XLA_FLAGS is read when JAX starts): one, shared by both
+tests that need it (tests/helpers/sharded_runs.py); the one-device reference runs in this
+process (the CPU, one device, x64 on; a fresh Python otherwise).
+
+Cost (2 cores, otherwise idle): about 28 s: the 4-device process ~15 s, the one-device runs
+~13 s (a compile of the 512-run batch each).
+"""
 
 import json
 import math
 import os
 import subprocess
 import sys
+from pathlib import Path
 
+import jax
 import pytest
+from helpers import sharded_runs
 
-SCRIPT = """
-import json, jax, numpy as np
-jax.config.update("jax_enable_x64", True)
-from calm_jax.config import schema
-from calm_jax.core import sharding
-from calm_jax.run import engine
-cfgs = [schema.replace(schema.Config(), **{"robot.name": r, "seed": s, "sim.horizon": 0.4})
-        for r in ("r0", "r1", "r2") for s in range(86)]  # 258 runs, padded to 512
-res = engine.run_configs(cfgs)
-split = len(sharding.shard_runs(np.zeros(512)).sharding.device_set)
-print(json.dumps({"devices": jax.local_device_count(), "split": split,
-                  "metrics": [r.metrics for r in res]}))
-"""
+SCRIPT = Path(sharded_runs.__file__)
 
 
-def _run(devices):
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+@pytest.fixture(scope="module")
+def four_devices():
+    """One fresh Python with 4 host devices (XLA_FLAGS must be set before JAX starts): ->
+    {"runs": sharded_runs.batch_runs(), "per_device": sharded_runs.per_device_check()}."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
                CALM_JAX_CACHE="off", JAX_PLATFORMS="cpu")
-    out = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True,
+    out = subprocess.run([sys.executable, str(SCRIPT)], env=env, capture_output=True,
                          text=True, timeout=300, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def test_four_host_devices_match_one():
-    one, four = _run(1), _run(4)
+def _one_device() -> dict:
+    """The runs on one device: in this process when it is what the subprocess would be (the
+    CPU, one device, x64 on), else in a fresh Python with one device."""
+    if jax.default_backend() == "cpu" and jax.local_device_count() == 1 and \
+            jax.config.jax_enable_x64:
+        return sharded_runs.batch_runs()
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1",
+               CALM_JAX_CACHE="off", JAX_PLATFORMS="cpu")
+    code = (f"import sys, json, jax; sys.path.insert(0, {str(SCRIPT.parent)!r}); "
+            "jax.config.update('jax_enable_x64', True); import sharded_runs; "
+            "print(json.dumps(sharded_runs.batch_runs()))")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                         text=True, timeout=300, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.subprocess
+def test_four_host_devices_match_one(four_devices):
+    one, four = _one_device(), four_devices["runs"]
     assert one["devices"] == 1 and four["devices"] == 4 and four["split"] == 4
     for a, b in zip(one["metrics"], four["metrics"], strict=True):
         assert a.keys() == b.keys()
@@ -62,35 +81,9 @@ def test_enable_host_devices_sets_xla_flags_once(monkeypatch):
         runtime.enable_host_devices()
 
 
-PER_DEVICE = """
-import json, jax, jax.numpy as jnp, numpy as np
-from calm_jax.core import lanes
-from calm_jax.core import sharding
-def live(s):
-    return s[0] > 1
-def body(a, s):
-    x, n = s
-    return jnp.where(x % 2 == 0, x // 2, 3 * x + a), n + 1
-def f(a, x):
-    return jax.vmap(lambda x: lanes.while_live(live, body, a, (x, 0 * x)))(x)
-x = sharding.shard_runs(jnp.asarray(np.random.default_rng(0).integers(1, 99, 512)))
-split = jax.jit(sharding.per_device(f, 512, (False, True)))
-text = split.lower(1, x).compile().as_text()
-print(json.dumps({"same": bool(all(np.array_equal(np.asarray(u), np.asarray(v))
-                                   for u, v in zip(split(1, x), jax.jit(f)(1, x)))),
-                  "collectives": sum(text.count(op) for op in ("all-reduce(", "all-gather(",
-                                                               "collective-permute(")),
-                  "unsplit_is_fn": sharding.per_device(f, 8, (False, True)) is f}))
-"""
-
-
-def test_per_device_runs_each_block_alone():
+@pytest.mark.subprocess
+def test_per_device_runs_each_block_alone(four_devices):
     """sharding.per_device: each device loops over its own block (no collective in the
     program), with the results of the one-program batch; a batch too small to split is left
-    as it is."""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
-               CALM_JAX_CACHE="off", JAX_PLATFORMS="cpu")
-    out = subprocess.run([sys.executable, "-c", PER_DEVICE], env=env, capture_output=True,
-                         text=True, timeout=300, check=True)
-    res = json.loads(out.stdout.strip().splitlines()[-1])
-    assert res == {"same": True, "collectives": 0, "unsplit_is_fn": True}
+    as it is (4 host devices, the process of test_four_host_devices_match_one)."""
+    assert four_devices["per_device"] == {"same": True, "collectives": 0, "unsplit_is_fn": True}

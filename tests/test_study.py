@@ -1,5 +1,9 @@
 """Seed studies: a tiny study writes its table, summary and figure, compiles once for all its
-chunks, and its per-run metrics equal those of the same runs through engine.run_configs."""
+chunks, and its per-run metrics equal those of the same runs through engine.run_configs.
+
+Cost (2 cores, otherwise idle): about 17 s: the tiny study ~11 s (its one rollout compile, which
+the run_configs comparison reuses), the rest ~2 s each or less.
+"""
 
 import csv
 import dataclasses
@@ -17,7 +21,8 @@ from calm_jax.run import engine, study
 from calm_jax.run.intervals import wilson_interval
 from calm_jax.run.report import METRIC_KEYS
 from calm_jax.sim.rollout import TRACES
-from calm_jax.worlds.world import narrowest_opening, random_cluttered_world
+from calm_jax.worlds.builders import random_cluttered_world
+from calm_jax.worlds.world import narrowest_opening
 
 SC = schema.StudyConf(n=12, robots=["r0", "r1", "r2"], seeds_per_world=2, world_seed=5, seed=3,
                  chunk_worlds=1, table_batch=1)
@@ -69,7 +74,10 @@ def test_study_metrics_equal_run_configs(tiny):
         cfgs = [schema.replace(BASE, **{"world.name": "random", "world.table_seed": ws,
                                    "robot.name": r["robot"], "seed": r["noise_seed"]})
                 for r in rows]
-        ref = engine.run_configs(cfgs)
+        # (in chunks of the study's size: the same compiled rollout runs them, so what is
+        # compared is the rest of the path: the worlds, tables and parameters each builds)
+        chunk = SC.chunk_worlds * SC.seeds_per_world * len(SC.robots)
+        ref = engine.run_configs(cfgs, engine=engine.Engine(max_chunk=chunk))
         for row, rr in zip(rows, ref, strict=True):
             assert rr.error is None
             for k in METRIC_KEYS:

@@ -1,4 +1,10 @@
-"""Objectives for Hydra sweepers, and a real Optuna sweep over the batched launcher."""
+"""Objectives for Hydra sweepers, and a real Optuna sweep over the batched launcher.
+
+Cost (2 cores, otherwise idle): about 70 s: the wider-window reuse ~20 s (two compiles), the
+submitit chunks ~18 s (the console script and two chunk processes, each compiling once) after
+the session's reference sweep (~17 s where no other file ran it first), the Optuna sweep ~13 s
+(in this process, one compile), the rest < 1 s.
+"""
 
 import json
 import re
@@ -6,6 +12,7 @@ import subprocess
 
 import pytest
 from conftest import CLI
+from helpers.sweeps import console_run
 from omegaconf import OmegaConf
 
 from calm_jax.config import schema
@@ -48,16 +55,16 @@ def test_bad_objectives_are_config_errors(changes, field):
     assert any(p.startswith(field) for p in e.value.problems), e.value.problems
 
 
-def test_optuna_sweep_runs_each_batch_of_trials_in_one_compilation(tmp_path):
+def test_optuna_sweep_runs_each_batch_of_trials_in_one_compilation(tmp_path, run_app, capsys):
     """``calm-jax -m hparams_search=r2_optuna`` (the shipped preset), 5 trials in batches of 2:
     every trial completes, the sweep compiles once (the last batch of 1 reuses the program),
-    and the best value and parameters reported are those of the best trial."""
+    and the best value and parameters reported are those of the best trial. (In-process, as
+    the console script runs it: float32, a fresh rollout cache.)"""
     d = tmp_path / "optuna"
-    p = subprocess.run(
-        [CLI, "-m", "hparams_search=r2_optuna", "hydra.sweeper.n_trials=5",
-         "hydra.sweeper.n_jobs=2", "seeds=2", "sim.horizon=1.0", "world.start=[27.3,0.0]",
-         f"hydra.sweep.dir={d}"], cwd=tmp_path, text=True, stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT, timeout=300)
+    p = console_run(
+        run_app, capsys, "-m", "hparams_search=r2_optuna", "hydra.sweeper.n_trials=5",
+        "hydra.sweeper.n_jobs=2", "seeds=2", "sim.horizon=1.0", "world.start=[27.3,0.0]",
+        f"hydra.sweep.dir={d}", cwd=tmp_path)
     assert p.returncode == 0, p.stdout
     batches = re.findall(r"Batched sweep: (\d+) jobs \((\d+) calm_jax, (\d+) failed\), (\d+) "
                          r"compilations?", p.stdout)
@@ -96,6 +103,7 @@ def test_a_compiled_wider_window_is_reused_with_identical_metrics():
     assert again == own
 
 
+@pytest.mark.subprocess
 def test_submitit_chunks_give_the_batched_launchers_results(tmp_path, reference_sweep):
     """``hydra/launcher=batched_submitit_local`` with chunk_size=3: the reference sweep's 6
     jobs go out as 2 submitit jobs (subprocesses here, Slurm array tasks on a cluster), each
