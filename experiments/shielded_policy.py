@@ -121,8 +121,8 @@ def start_of(key, world):
         key, (2,), world.start.dtype, -box, box))
 
 
-def make_rollouts(env: CalmEnv, unravel):
-    """jit(vmap over members (M) of vmap over environments (N) of one run): flat policy
+def make_rollouts(env: CalmEnv, unravel, n_steps: int):
+    """jit(vmap over members (M) of vmap over environments (N) of one run of n_steps): flat policy
     parameters (M, D), keys (M, N), the env's parameters (shared by all runs) and ``shield``
     () bool; -> dict of (M, N) arrays: return, reached, collided, certified, min_true_h,
     cbf_active_frac. Each run's start is drawn from its key; its noise from the same key."""
@@ -140,7 +140,7 @@ def make_rollouts(env: CalmEnv, unravel):
             return (state, obs, total + reward), None
 
         (state, _, total), _ = jax.lax.scan(body, (state, obs, jnp.zeros(())), None,
-                                            length=env.static.n_steps)
+                                            length=n_steps)
         m = env.metrics(state, params)
         return {"return": total, **{k: m[k] for k in (
             "reached_goal", "collided", "certified", "min_true_h", "cbf_active_frac")}}
@@ -237,12 +237,13 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     env, params = calm_jax.make_env(**TASK, **{"sim.horizon": a.horizon})
     timings["setup_s"] = time.perf_counter() - t0
-    print(f"task: {TASK}, horizon {a.horizon} s ({env.static.n_steps} steps), start box "
+    n_steps = int(params.run.n_steps)
+    print(f"task: {TASK}, horizon {a.horizon} s ({n_steps} steps), start box "
           f"+-{START_BOX} m; setup {timings['setup_s']:.1f} s", flush=True)
 
     key_init, key_es = jax.random.split(jax.random.key(a.seed))
     flat, unravel = ravel_pytree(init_policy(key_init, a.hidden))
-    rollouts = make_rollouts(env, unravel)
+    rollouts = make_rollouts(env, unravel, n_steps)
     opt = optax.adam(a.lr)
     opt_state = opt.init(flat)
     es_update = make_es_update(opt, a.sigma)
@@ -293,7 +294,7 @@ def main(argv=None) -> dict:
           f"evaluation ON {timings['eval_on_s']:.2f} s, OFF {timings['eval_off_s']:.2f} s; "
           f"rollout compiles: {timings['rollout_compiles']}")
     result = {"task": TASK, "start_box": list(START_BOX), "args": vars(a),
-              "n_steps": env.static.n_steps, "curve": curve, "evaluation": rows,
+              "n_steps": n_steps, "curve": curve, "evaluation": rows,
               "timings": timings,
               "policy": jax.tree.map(lambda v: np.asarray(v).tolist(), unravel(flat))}
     if out_dir is not None:

@@ -85,7 +85,7 @@ def main(app) -> None:
     cfg = validate(schema.to_config(app.run))
     out = Path(tc.out or HydraConfig.get().runtime.output_dir)
     say = runtime.default_progress
-    g = engine.seed_group(cfg, tc.train_seeds)
+    g = engine.seed_group(cfg, tc.train_seeds, scan=True)
     params = stack_params(g.params)
     p0 = jax.tree.map(lambda a: a[0], params)
     theta = diff.init_theta(p0, g.static.dt)

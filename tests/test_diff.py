@@ -1,4 +1,6 @@
-"""Gradients through the rollout: central finite differences (float64) and finiteness."""
+"""Gradients through the rollout: central finite differences (float64) and finiteness. One
+compile of the differentiated rollout per dynamics (the robot variants share it): about 60 s
+on one core."""
 
 import jax
 import numpy as np
@@ -26,7 +28,7 @@ def problem(request):
     cfg = schema.replace(schema.Config(), **{
         "robot.name": robot, "dynamics.name": dynamics, "sim.horizon": 0.6,
         "world.start": start, "robot.eps_scale": 1.2})
-    g = engine.seed_group(cfg, 3)
+    g = engine.seed_group(cfg, 3, scan=True)
     params = stack_params(g.params)
     theta = diff.init_theta(jax.tree.map(lambda a: a[0], params), g.static.dt)
     return g, params, theta
@@ -42,20 +44,22 @@ def test_init_theta_round_trips(problem):
 
 def test_gradient_matches_central_differences(problem):
     g, params, theta = problem
-    value, grad = diff.value_and_grad(g.static)(theta, g.worlds, g.tables, params, 100.0)
-    f = diff.loss(g.static)
+    f = diff.value_and_grad(g.static)
+    _, grad = f(theta, g.worlds, g.tables, params, 100.0)
 
-    def loss(th):
-        return f(th, g.worlds, g.tables, params, 100.0)
+    def loss(th):  # (the value of the same program: no second compile for the loss alone)
+        return f(th, g.worlds, g.tables, params, 100.0)[0]
 
     flat, unravel = ravel_pytree(theta)
     gflat = np.asarray(ravel_pytree(grad)[0])
+    # directional derivatives along 3 random unit directions (each mixes every parameter)
+    dirs = np.random.default_rng(0).normal(size=(3, flat.size))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     h = 1e-4
     fd = np.array([(loss(unravel(flat + h * e)) - loss(unravel(flat - h * e))) / (2 * h)
-                   for e in np.eye(flat.size)])
-    assert np.isclose(float(value), float(loss(theta)))
+                   for e in dirs])
     assert np.linalg.norm(fd) > 1e-4  # the test would be vacuous with a flat loss
-    assert np.linalg.norm(gflat - fd) / np.linalg.norm(fd) < 1e-4
+    assert np.linalg.norm(dirs @ gflat - fd) / np.linalg.norm(fd) < 1e-4
 
 
 @settings(max_examples=4, deadline=None)

@@ -1,7 +1,8 @@
 """The batched rollout: smoke checks for every scenario, determinism across batching, one
-compilation per static shape, and the paper's qualitative Gap-world result. Seven compiles of
-the rollout, each for a property that needs its own program (a batch size, a horizon, early
-exit or tiling): about 70 s on one core."""
+compilation per static shape, and the paper's qualitative Gap-world result. Six compiles of
+the rollout, each for a property that needs its own program (records in two worlds, batches
+of 8 and 16, the full-length scan, tiling, the animation's records): about 60 s on one
+core."""
 
 import math
 
@@ -60,17 +61,20 @@ def test_one_compilation_for_equal_shapes(scenarios):
     assert TRACES["batch_rollout"] == before
 
 
-def test_metrics_are_bit_identical_alone_and_in_a_batch_of_64():
+def test_metrics_are_bit_identical_alone_and_in_a_batch_of_16():
+    """A run's metrics do not depend on its batch: alone (padded to the smallest chunk), or
+    among 15 others of other robots, seeds and horizons (one program for every horizon; the
+    batch of 16 is gap_e1's program)."""
     base = {"sim.horizon": 2.0}
     alone = engine.run_configs([_cfg(**base, seed=5, **{"robot.name": "r2"})])[0].metrics
-    batch = [_cfg(**base, seed=s, **{"robot.name": ("r0", "r1", "r2")[s % 3]})
-             for s in range(64)]
-    batch[37] = _cfg(**base, seed=5, **{"robot.name": "r2"})
-    inside = engine.run_configs(batch)[37].metrics
+    batch = [_cfg(seed=s, **{"robot.name": ("r0", "r1", "r2")[s % 3],
+                             "sim.horizon": (1.0, 2.0, 3.0)[s // 3 % 3]}) for s in range(16)]
+    batch[11] = _cfg(**base, seed=5, **{"robot.name": "r2"})
+    inside = engine.run_configs(batch)[11].metrics
     assert alone == inside
-    # the same run as one row of a vectorised seed axis (seeds 3..66) of another job (a batch
-    # of 64 again: the program above)
-    job = engine.run_configs([_cfg(**base, seed=3, seeds=64, **{"robot.name": "r2"})])[0]
+    # the same run as one row of a vectorised seed axis (seeds 3..18) of another job (a batch
+    # of 16 again: the program above)
+    job = engine.run_configs([_cfg(**base, seed=3, seeds=16, **{"robot.name": "r2"})])[0]
     row = job.metrics["seeds"][2]
     assert row == {k: alone[k] for k in row}
 
@@ -102,17 +106,18 @@ def test_gap_world_paper_result(gap_e1):
 
 def test_early_exit_and_tiling_match_the_full_horizon_scan():
     """Stopping once every run is done changes no metric (a done run's state is frozen), nor
-    does running the batch tile by tile (here 2 tiles of 2 runs, each with its own exit)."""
+    does running the batch tile by tile (here 4 tiles of 2 runs, each with its own exit). The
+    early-exit program is the one every 8-run gap-world batch runs (shared)."""
     import dataclasses
 
     from calm_jax.sim.rollout import batch_rollout
 
     cfgs = [_cfg(**{"robot.name": r, "seed": s, "sim.horizon": 24.0,
-                    "world.start": [17.0, 0.0]}) for r in ("r0", "r2") for s in (0, 1)]
+                    "world.start": [17.0, 0.0]}) for r in ("r0", "r2") for s in range(4)]
     g = engine.Engine().build_group(engine.validated_jobs(cfgs))
     params = stack_params(g.params)
     fast, _ = batch_rollout(g.static)(g.worlds, g.tables, params)
-    full, _ = batch_rollout(dataclasses.replace(g.static, early_exit=False))(
+    full, _ = batch_rollout(dataclasses.replace(g.static, n_steps=1200))(
         g.worlds, g.tables, params)
     tiled, _ = batch_rollout(dataclasses.replace(g.static, tile=2))(g.worlds, g.tables, params)
     assert np.asarray(fast["deadlocked"]).any() and np.asarray(fast["reached_goal"]).any()

@@ -20,16 +20,24 @@ from calm_jax.model.supervisor import READINGS, SOURCES, SupervisorParams
 from calm_jax.sim.params import RunParams, Static
 
 
-def static_for(cfg: schema.Config, window: int = 0) -> Static:
+def horizon_steps(cfg: schema.Config) -> int:
+    """The config's horizon in steps, round(horizon / dt)."""
+    return int(round(cfg.sim.horizon / cfg.sim.dt))
+
+
+def static_for(cfg: schema.Config, window: int = 0, *, scan: bool = False) -> Static:
     """The compile-time signature of a validated config's runs for an envelope window size
-    (0: not chosen yet, as in :func:`group_key`)."""
+    (0: not chosen yet, as in :func:`group_key`): the early-exit loop, whatever the horizon,
+    or the scan of the horizon's steps where per-step records need it, or ``scan`` asks for
+    it (reverse-mode differentiation)."""
     sim = cfg.sim
+    record = bool(sim.record or sim.animate)
     return Static(
-        n_steps=int(round(sim.horizon / sim.dt)), dt=float(sim.dt),
+        n_steps=horizon_steps(cfg) if record or scan else None, dt=float(sim.dt),
         working_set=int(sim.working_set),
         window=window, deadlock_steps=int(round(sim.deadlock_time / sim.dt)),
         deadlock_progress=float(sim.deadlock_progress),
-        goal_tolerance=float(sim.goal_tolerance), record=bool(sim.record or sim.animate),
+        goal_tolerance=float(sim.goal_tolerance), record=record,
         dynamics=make_dynamics(cfg.dynamics))
 
 
@@ -66,6 +74,7 @@ def run_params(cfg: schema.Config, seed: int, world_index: int) -> RunParams:
     pe, s, r = cfg.perception, cfg.supervisor, cfg.robot
     return RunParams(
         variant=i32(ROBOT_NAMES.index(r.name)), seed=i32(seed), world_index=i32(world_index),
+        n_steps=i32(horizon_steps(cfg)),
         gamma=f32(r.gamma), eps_scale=f32(r.eps_scale), gain=f32(r.gain),
         perception=Perception(f32(pe.sigma_min), f32(pe.sigma_max), f32(pe.s_max),
                               f32(pe.confidence), f32(pe.noise_trunc)),

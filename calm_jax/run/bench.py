@@ -74,7 +74,7 @@ def _rollout_program(world: str, robot: str, batch: int, steps: int, dynamics: s
     args = (g.worlds, g.tables, stack_params(g.params))
     t0 = time.perf_counter()
     compiled = batch_rollout(g.static).lower(*args).compile()
-    return compiled, args, g.static.n_steps, time.perf_counter() - t0
+    return compiled, args, int(g.params[0].n_steps), time.perf_counter() - t0
 
 
 def bench_rollout(world: str, robot: str, batch: int, steps: int, repeats: int,
@@ -158,11 +158,11 @@ def padded_instances(k: int, batch: int, base: int = PAD_BASE):
             np.concatenate([b, rng.uniform(0, 0.3, (batch, k - base))], 1))
 
 
-def _solve(u, g, cc, bb=None):  # b = None: the exact half-plane QP (b known to be zero)
+def solve(u, g, cc, bb=None):  # b = None: the exact half-plane QP (b known to be zero)
     return safety_filter(u, g, cc, 1.0, bb)  # the rollout's default working set
 
 
-def _program(programs: dict, fn, args: tuple, batch: int):
+def filter_program(programs: dict, fn, args: tuple, batch: int):
     """The compiled ``jit(per_device(vmap(fn)))`` of ``args``' shapes: from ``programs`` (a
     dict, shared across calls, so that each function and shape compiles once) or compiled now;
     -> ``(program, compile seconds, None if it was in programs)``."""
@@ -192,7 +192,7 @@ def bench_filter(k: int, batch: int, repeats: int, programs: dict | None = None)
         calls = {}
         for prefix, inst in sets.items():
             args = shard_runs(tuple(jnp.asarray(x) for x in inst[:n_args]))
-            program, compile_s = _program(programs, _solve, args, batch)
+            program, compile_s = filter_program(programs, solve, args, batch)
             if compile_s is not None:
                 out[f"{prefix}{name}_compile_s"] = compile_s
             calls[prefix] = functools.partial(program, *args)
@@ -244,7 +244,8 @@ def bench_obstacles(k: int, batch: int, repeats: int, programs: dict | None = No
     compiled the shape; ``programs`` as for :func:`bench_filter`)."""
     u_nom, G, c, b, v = obstacle_instances(k, batch)
     args = shard_runs(tuple(jnp.asarray(x) for x in (u_nom, G, c, v, b)))
-    program, compile_s = _program({} if programs is None else programs, _solve_box, args, batch)
+    program, compile_s = filter_program({} if programs is None else programs, _solve_box,
+                                       args, batch)
     call = functools.partial(program, *args)
     res = call()
     out = {"K": k, "batch": batch, "dtype": str(args[0].dtype)}

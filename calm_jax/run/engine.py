@@ -35,6 +35,10 @@ from calm_jax.worlds.world import World
 
 MAX_CHUNK = 4096
 """Runs per compiled call; larger groups run in chunks of this size (padded, no recompile)."""
+MIN_CHUNK = 8
+"""Fewest runs per compiled call: a one-job run and every sweep of up to this many runs share
+one program (and its persistent-cache entry); a run alone costs about as much as 8 side by
+side next to the compile (docs/performance.md)."""
 REUSE_FACTOR = 8
 """A batch is padded up to a size already compiled for its signature when that is at most this
 many times its own padded size (a sweeper's last, smaller batch of trials: no recompile)."""
@@ -148,10 +152,10 @@ class Engine:
         return min(same, key=lambda s: s.window) if same else static
 
     def chunk_size(self, static: Static, n: int) -> int:
-        """Runs per compiled call for n runs: n padded to a power of two (so sweeps of similar
-        size share a compilation) or to a size this engine already ran ``static`` at (at most
-        REUSE_FACTOR times larger), at most ``max_chunk``."""
-        own = min(1 << (n - 1).bit_length(), self.max_chunk)
+        """Runs per compiled call for n runs: n padded to a power of two, at least MIN_CHUNK (so
+        sweeps of similar size share a compilation), or to a size this engine already ran
+        ``static`` at (at most REUSE_FACTOR times larger), at most ``max_chunk``."""
+        own = min(max(1 << (n - 1).bit_length(), MIN_CHUNK), self.max_chunk)
         done = [c for c in self.compiled.get(static, ()) if own <= c <= REUSE_FACTOR * own]
         chunk = min(done) if done else own
         self.compiled.setdefault(static, set()).add(chunk)
@@ -175,16 +179,18 @@ class Engine:
             self._tables.popitem(last=False)
         return self._tables[k]
 
-    def build_group(self, jobs: list[Job]) -> Group:
+    def build_group(self, jobs: list[Job], *, scan: bool = False) -> Group:
         """Worlds (padded to a common shape), their tables (built once per distinct world)
-        and the runs of validated jobs that share a group key (host-side)."""
+        and the runs of validated jobs that share a group key (host-side); ``scan``: the
+        fixed-length scan of the first job's horizon, not the early-exit loop
+        (:func:`calm_jax.config.lower.static_for`)."""
         cfg0 = jobs[0].cfg
         worlds = {}
         for job in jobs:
             worlds.setdefault(_world_key(job.cfg.world), job.world)
         shape = tuple(max(getattr(w, f) for w in worlds.values())
                       for f in ("n_obstacles", "n_beacons", "n_route"))
-        static = static_for(cfg0)
+        static = static_for(cfg0, scan=scan)
         built = [self.padded_with_tables(k, w, shape, static.dynamics) for k, w in worlds.items()]
         nx = max(t.slopes.shape[0] for _, t in built)
         ny = max(t.slopes.shape[1] for _, t in built)
@@ -202,11 +208,12 @@ class Engine:
                      params=params, static=dataclasses.replace(static, window=window),
                      runs=runs)
 
-    def seed_group(self, cfg: schema.Config, n: int) -> Group:
+    def seed_group(self, cfg: schema.Config, n: int, *, scan: bool = False) -> Group:
         """The group of n jobs of one config with seeds 0 .. n - 1 (validated once):
-        benchmarks and gradient experiments batch seeds this way."""
+        benchmarks and gradient experiments (``scan=True``) batch seeds this way."""
         cfg, world = validate_job(schema.to_config(cfg))
-        return self.build_group([Job(i, schema.replace(cfg, seed=i), world) for i in range(n)])
+        return self.build_group([Job(i, schema.replace(cfg, seed=i), world) for i in range(n)],
+                                scan=scan)
 
     def run_batch(self, worlds: World, tables, params: list[RunParams], static: Static, *,
                   chunk: int | None = None, say: Callable[[str], None] | None = None,
@@ -234,8 +241,9 @@ class Engine:
             rows += [run_metrics(m, i) for i in range(k)]
             if recs is not None:
                 recs += [{key: v[i] for key, v in rec.items()} for i in range(k)]
+            steps = chunk * max(int(q.n_steps) for q in part)  # (the loop's bound)
             say(f"{name}: runs {lo + 1}-{lo + k} of {n} "
-                f"({chunk * static.n_steps / dt:,.0f} robot-steps/s incl. compile) in {dt:.1f} s")
+                f"({steps / dt:,.0f} robot-steps/s incl. compile) in {dt:.1f} s")
         return rows, recs
 
     def run_group(self, jobs: list[Job], say: Callable[[str], None] | None = None,
@@ -282,6 +290,7 @@ def run_configs(cfgs: list[Any], *, progress: Callable[[str], None] | None = Non
     return (engine or Engine()).run_configs(cfgs, progress=progress)
 
 
-def seed_group(cfg: schema.Config, n: int, engine: Engine | None = None) -> Group:
+def seed_group(cfg: schema.Config, n: int, engine: Engine | None = None, *,
+               scan: bool = False) -> Group:
     """:meth:`Engine.seed_group` on ``engine`` (a fresh one when None)."""
-    return (engine or Engine()).seed_group(cfg, n)
+    return (engine or Engine()).seed_group(cfg, n, scan=scan)

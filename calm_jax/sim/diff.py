@@ -61,8 +61,10 @@ def apply_theta(p: RunParams, theta: dict, dt: float) -> RunParams:
 
 def batch_metrics(theta, worlds, tables, params: RunParams, st: Static) -> dict:
     """Per-run metrics (batched params) under theta; differentiable w.r.t. theta."""
-    st = dataclasses.replace(st, early_exit=False)  # reverse mode needs the fixed-length scan
-
+    if st.n_steps is None:
+        raise ValueError("the differentiable rollout needs the fixed-length scan (reverse mode "
+                         "cannot run the early-exit loop): a Static with n_steps set, e.g. "
+                         "seed_group(cfg, n, scan=True)")
     batch = jax.vmap(lambda p: apply_theta(p, theta, st.dt))(params)
     return rollout(worlds, tables, batch, st)[0]
 
@@ -72,12 +74,6 @@ def surrogate_loss(theta, worlds, tables, params: RunParams, st: Static,
     """mean soft_time + violation_weight * mean soft_violation over the batch; -> ()."""
     m = batch_metrics(theta, worlds, tables, params, st)
     return jnp.mean(m["soft_time"]) + violation_weight * jnp.mean(m["soft_violation"])
-
-
-@functools.cache
-def loss(st: Static):
-    """jit(surrogate_loss) for one static signature (cached)."""
-    return jax.jit(lambda th, w, t, p, vw: surrogate_loss(th, w, t, p, st, vw))
 
 
 @functools.cache

@@ -74,7 +74,8 @@ class Observation:
 @dataclasses.dataclass(frozen=True)
 class CalmEnv:
     """The environment of one static signature (:class:`~calm_jax.sim.params.Static`: the
-    dynamics, horizon ``n_steps``, time step, filter and deadlock settings)."""
+    dynamics, time step, filter and deadlock settings); the horizon is the run's
+    (``params.run.n_steps``): an episode is done there."""
 
     static: Static
     collision_penalty: float = 10.0
@@ -129,7 +130,7 @@ class CalmEnv:
             st.dynamics.position(s.x), world.route), 0.0)
         reward = (progress - self.collision_penalty * first_hit
                   - self.deadlock_penalty * (tr.alive & tr.deadlocked & ~tr.reached))
-        done = sim.done | (sim.t >= st.n_steps)
+        done = sim.done | (sim.t >= p.n_steps)
         info = {"layer": ctl.info, "u": ctl.u, "h_true": h_true, "reached": tr.reached,
                 "deadlocked": tr.deadlocked, "collided": stats.min_true_h < 0}
         return new, self.observe(new, params), reward, done, info

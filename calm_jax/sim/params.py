@@ -20,7 +20,8 @@ class RunParams:
     """Per-run parameters (all array leaves; batch them with a leading axis).
 
     variant () int32: R0, R1 or R2 (:data:`calm_jax.core.constants.ROBOT_NAMES`). seed () int32: the
-    run's key is fold_in(key(0), seed). world_index () int32 into the stacked worlds. gamma ():
+    run's key is fold_in(key(0), seed). world_index () int32 into the stacked worlds. n_steps ()
+    int32: the run's horizon in steps (steps from it on are inert). gamma ():
     alpha(h) = gamma h. eps_scale (): multiplies the error radius (>= 1 keeps P1). gain ():
     nominal controller gain. tables_certified () bool: the world's constants and tables were
     built certified (only read by the run's certificate).
@@ -29,6 +30,7 @@ class RunParams:
     variant: jax.Array
     seed: jax.Array
     world_index: jax.Array
+    n_steps: jax.Array
     gamma: jax.Array
     eps_scale: jax.Array
     gain: jax.Array
@@ -39,16 +41,21 @@ class RunParams:
 
 @dataclasses.dataclass(frozen=True)
 class Static:
-    """What changes the compiled program: the dynamics, horizon and sizes (hashable)."""
+    """What changes the compiled program: the dynamics, the loop, sizes and thresholds
+    (hashable).
 
-    n_steps: int = 3000
+    ``n_steps`` None: the early-exit loop, which runs until every run is done or past its own
+    horizon (``RunParams.n_steps``: runs of any horizons share one program). An int: a
+    fixed-length ``lax.scan`` of that many steps, what per-step records (``record``) and
+    reverse-mode differentiation need; it must cover every run's horizon."""
+
+    n_steps: int | None = None
     dt: float = 0.02
     working_set: int = 4
     window: int = 4
     deadlock_steps: int = 250
     deadlock_progress: float = 0.25
     goal_tolerance: float = 0.25
-    record: bool = False
-    early_exit: bool = True  # stop once a run is done (a while loop: not reverse-differentiable)
+    record: bool = False  # per-step records (B, n_steps, ...): needs the scan
     tile: int = 1024  # batches of several tiles run tile by tile (see batch_rollout)
     dynamics: Dynamics = SINGLE_INTEGRATOR

@@ -1,12 +1,13 @@
-"""A batch of runs over the horizon: :func:`calm_jax.sim.step.step` vmapped over the runs inside a
-``lax.scan`` (or an early-exit loop of scanned blocks), the running statistics updated each
-step, jitted per static signature (:func:`batch_rollout`).
+"""A batch of runs over their horizons: :func:`calm_jax.sim.step.step` vmapped over the runs
+inside an early-exit loop of scanned blocks (or one ``lax.scan`` of ``Static.n_steps`` steps
+where records or reverse-mode AD need it), the running statistics updated each step, jitted
+per static signature (:func:`batch_rollout`).
 
-Everything a sweep varies (robot variant, noise, gamma, supervisor, seed, world index) is an
-array leaf of :class:`calm_jax.sim.params.RunParams`; only shapes and a few switches in
-:class:`calm_jax.sim.params.Static` change the compiled program. Worlds and their Lipschitz tables
-are stacked (W, ...) and each run picks its own by ``world_index``, so runs in different worlds
-share one compiled call.
+Everything a sweep varies (robot variant, noise, gamma, supervisor, seed, world index, and the
+horizon in the early-exit loop) is an array leaf of :class:`calm_jax.sim.params.RunParams`;
+only shapes and a few switches in :class:`calm_jax.sim.params.Static` change the compiled
+program. Worlds and their Lipschitz tables are stacked (W, ...) and each run picks its own by
+``world_index``, so runs in different worlds share one compiled call.
 """
 
 from __future__ import annotations
@@ -28,9 +29,10 @@ EXIT_BLOCK = 50
 """Steps per block of the early-exit loop (a run stops at the first block end after done)."""
 RECORD_FIELDS = ("x_hat", "sigma_true", "sigma_star", "eps", "beta", "v_max", "level", "u",
                  "u_nom", "margin", "env", "active")
-"""Fields of :class:`calm_jax.sim.step.Control` or its layer info kept per step when
-``Static.record`` (with the true state ``x`` before the step, ``h_true`` after it and
-``alive``)."""
+"""What is kept per step when ``Static.record`` (with the true state ``x`` before the step,
+``h_true`` after it and ``alive``): :data:`CONTROL_FIELDS` from the step's
+:class:`calm_jax.sim.step.Control`, the others from its :class:`calm_jax.sim.layer.LayerInfo`."""
+CONTROL_FIELDS = frozenset({"x_hat", "sigma_true", "u"})
 
 
 def params_finite(p: RunParams) -> jax.Array:
@@ -43,14 +45,15 @@ def params_finite(p: RunParams) -> jax.Array:
 
 def record(tr: Transition) -> dict:
     """The per-step record of a transition (:data:`RECORD_FIELDS`)."""
-    return dict(x=tr.before.x, h_true=jnp.min(tr.h), alive=tr.alive,
-                **{k: getattr(tr.control, k) if hasattr(tr.control, k)
-                   else getattr(tr.control.info, k) for k in RECORD_FIELDS})
+    return dict(x=tr.before.x, h_true=jnp.min(tr.h), alive=tr.alive, **{
+        k: getattr(tr.control if k in CONTROL_FIELDS else tr.control.info, k)
+        for k in RECORD_FIELDS})
 
 
 def rollout(worlds: World, tables: LipschitzTables, p: RunParams, st: Static):
-    """A batch of runs ``p`` (leading axis B) over the horizon; worlds/tables stacked
-    (W, ...). -> (metrics, records), each with a leading axis B (records ``(B, T, ...)``).
+    """A batch of runs ``p`` (leading axis B), each over its own horizon; worlds/tables
+    stacked (W, ...). -> (metrics, records), each with a leading axis B (records
+    ``(B, st.n_steps, ...)``; None in the early-exit loop, ``st.n_steps`` None).
 
     The loops are outside and the step is vmapped inside (``scan(vmap(step))``, equal to
     ``vmap(scan(step))`` run by run): the step is batched once, not again by each loop's
@@ -79,19 +82,20 @@ def rollout(worlds: World, tables: LipschitzTables, p: RunParams, st: Static):
 
     init = jax.vmap(init_one)(world, p)
     v_metrics = jax.vmap(lambda r, s, world, p: run_stats.metrics(r, s, world, p, st))
-    if st.record or not st.early_exit:
+    if st.n_steps is not None:
         (s, r), recs = jax.lax.scan(lambda c, _: body(c), init, None, length=st.n_steps)
         return v_metrics(r, s, world, p), jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), recs)
 
     def going(c):
-        return (c[0].t < st.n_steps) & ~c[0].done
+        return (c[0].t < p.n_steps) & ~c[0].done
 
     def block(c):
         new = jax.lax.scan(lambda c, _: (body(c)[0], None), c, None, length=EXIT_BLOCK)[0]
         return tree.where(going(c), new, c)
 
     s, r = jax.lax.while_loop(lambda c: jnp.any(going(c)), block, init)
-    r = jax.vmap(lambda r, s, world: run_stats.finish_frozen(r, s, world, st))(r, s, world)
+    r = jax.vmap(lambda r, s, world, p: run_stats.finish_frozen(r, s, world, p, st))(
+        r, s, world, p)
     return v_metrics(r, s, world, p), None
 
 

@@ -128,10 +128,11 @@ def update(r: RunStats, tr: Transition, world: World, st: Static) -> RunStats:
     )
 
 
-def finish_frozen(r: RunStats, s: SimState, world: World, st: Static) -> RunStats:
+def finish_frozen(r: RunStats, s: SimState, world: World, p: RunParams, st: Static
+                  ) -> RunStats:
     """Add the surrogate increments of the steps a run stopped early would still have taken
-    (its state is frozen, so every remaining step adds the same)."""
-    left = jnp.maximum(st.n_steps - s.t, 0) * st.dt
+    within its horizon (its state is frozen, so every remaining step adds the same)."""
+    left = jnp.maximum(p.n_steps - s.t, 0) * st.dt
     h = clearances(s.x, world, st.dynamics)
     p = st.dynamics.position(s.x)
     return r.replace(

@@ -113,7 +113,7 @@ def advance(s: SimState, ctl: Control, world: World, p: RunParams, st: Static
         x_new = dyn.integrate(s.x, u, st.dt)
         finite = (jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(ctl.info.u_nom))
                   & ctl.info.rows_finite)
-    in_horizon = t < st.n_steps  # steps past the horizon (early-exit blocks) are inert
+    in_horizon = t < p.n_steps  # steps past the run's horizon (loop blocks, longer scans): inert
     alive = ~s.done & in_horizon
     x_new = jnp.where(alive & finite, x_new, s.x)
 
