@@ -18,6 +18,12 @@ if "CALM_JAX_CACHE" not in os.environ:
     os.environ["CALM_JAX_CACHE"] = tempfile.mkdtemp(prefix="calm_jax_tests_xla_")
     atexit.register(shutil.rmtree, os.environ["CALM_JAX_CACHE"], True)
 
+# One device per process, in-process and in every subprocess (a console script splits the CPU
+# into a device per core otherwise): the test processes then compile the same programs, under
+# the same cache keys (the device count and XLA_FLAGS are part of them), so each program is
+# compiled once per session. tests/test_sharding.py sets its own counts to check the split.
+os.environ.setdefault("CALM_JAX_HOST_DEVICES", "off")
+
 # matplotlib's font cache is built here, once: on a fresh machine its first import builds it and,
 # where that takes over 5 s (a loaded 2-core runner), logs "Matplotlib is building the font
 # cache" to stderr, which in a calm-jax subprocess would break the tests that read its stderr.

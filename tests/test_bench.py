@@ -10,19 +10,22 @@ import numpy as np
 import pytest
 
 from calm_jax.cli import bench as bench_cli
-from calm_jax.model.filter.qp import safety_filter
 from calm_jax.run import bench, profiling
+
+PADDED_K, FILTER_BATCH = bench.PAD_BASE + 22, 1024
+"""The filter's shapes in this file: the bench's rows and the padded-instance check share
+their four compiled programs (K = PAD_BASE and PADDED_K, b = 0 and b > 0)."""
 
 
 def test_bench_writes_json(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # main() may extend it
     out = tmp_path / "bench.json"
-    bench_cli.main(["--batches", "2", "--robots", "r0", "--steps", "4", "--filter-k",
-                    str(bench.PAD_BASE + 1), "--filter-batch", "8", "--repeats", "1", "--profile",
-                    "--obstacles", "--json", str(out)])
+    bench_cli.main(["--batches", "8", "--robots", "r0", "--steps", "4", "--filter-k",
+                    str(PADDED_K), "--filter-batch", str(FILTER_BATCH), "--repeats", "1",
+                    "--profile", "--obstacles", "--json", str(out)])
     data = json.loads(out.read_text())
     (row,) = data["rollout"]
-    assert row["batch"] == 2 and row["steps"] == 4 and row["robot_steps_per_s"] > 0
+    assert row["batch"] == 8 and row["steps"] == 4 and row["robot_steps_per_s"] > 0
     assert row["compile_s"] > 0 and row["peak_rss_mib"] > 0
     parts = row["profile"]["parts"]  # every kernel charged to a part of the step
     assert set(parts) <= set(profiling.PARTS) | {"other"}
@@ -30,7 +33,7 @@ def test_bench_writes_json(tmp_path, capsys, monkeypatch):
     assert abs(sum(parts.values()) - 1.0) < 1e-9 and row["profile"]["kernel_ms"] > 0
     assert all(k["part"] in parts and k["count"] >= 1 for k in row["profile"]["kernels"])
     (f,) = data["filter"]
-    assert f["K"] == bench.PAD_BASE + 1
+    assert f["K"] == PADDED_K
     for name in ("b0", "b_pos"):  # K rows, and PAD_BASE rows alone and padded to K
         assert all(f[f"{p}{name}_solves_per_s"] > 0 for p in ("", "base_", "padded_"))
         assert f[f"padded_{name}_cost_ratio"] == pytest.approx(
@@ -41,8 +44,9 @@ def test_bench_writes_json(tmp_path, capsys, monkeypatch):
         assert f"{name}_compile_s" in f and f"base_{name}_compile_s" in f
         assert f"padded_{name}_compile_s" not in f
     (o,) = data["obstacles"]  # the filter alone on obstacle instances, its own program
-    assert o["K"] == bench.PAD_BASE + 1 and o["batch"] == 8 and o["compile_s"] > 0
-    assert o["call_ms"] > 0 and o["solves_per_s"] == pytest.approx(8 / (o["call_ms"] / 1e3))
+    assert o["K"] == PADDED_K and o["batch"] == FILTER_BATCH and o["compile_s"] > 0
+    assert o["call_ms"] > 0 and o["solves_per_s"] == pytest.approx(
+        FILTER_BATCH / (o["call_ms"] / 1e3))
     assert o["mean_rounds"] >= 0 and 0 <= o["feasible_share"] <= 1 and o["dtype"]
     assert data["backend"] and data["jax"] and data["compare"] == []
     assert data["tables"] == [] and data["machine"]["cpu_count"] == os.cpu_count()
@@ -91,11 +95,14 @@ def test_padded_instances_are_the_same_problems():
     """The padded rows (the bench's cost per row at a fixed difficulty) never enter the
     solution: the same input and flags as on the base instances, with b = 0 and b > 0, and
     about the same rounds (an added row can enter a first working set)."""
-    n = 1024
+    n = FILTER_BATCH
     base = [jnp.asarray(x) for x in bench.filter_instances(bench.PAD_BASE, n)]
-    padded = [jnp.asarray(x) for x in bench.padded_instances(bench.PAD_BASE + 22, n)]
-    assert padded[1].shape == (n, bench.PAD_BASE + 22, 2)
-    solve = jax.jit(jax.vmap(lambda u, g, c, *b: safety_filter(u, g, c, 1.0, *b)))
+    padded = [jnp.asarray(x) for x in bench.padded_instances(PADDED_K, n)]
+    assert padded[1].shape == (n, PADDED_K, 2)
+
+    def solve(*args):  # (the bench's programs: loaded from the session's cache)
+        return bench.filter_program({}, bench.solve, args, n)[0](*args)
+
     for n_args in (3, 4):  # b = 0 (no b), b > 0
         r, r_pad = solve(*base[:n_args]), solve(*padded[:n_args])
         np.testing.assert_array_equal(r_pad.feasible, r.feasible)

@@ -280,10 +280,10 @@ def test_cli_bad_values_exit_2_with_one_line(run_app, capsys, tmp_path, arg, nee
 
 @pytest.fixture(scope="module")
 def batch():
-    """Three runs of one job (seeds 0-2, 10 steps), their rollout and unpoisoned metrics."""
-    g = engine.Engine().build_group(engine.validated_jobs([schema.replace(schema.Config(), **{
-        "sim.horizon": 0.2,
-                                                                          "seeds": 3})]))
+    """Eight runs of one job (seeds 0-7, 10 steps: the shape of every 8-run gap-world batch,
+    a shared program), their rollout and unpoisoned metrics."""
+    g = engine.Engine().build_group(engine.validated_jobs([schema.replace(
+        schema.Config(), **{"sim.horizon": 0.2, "seeds": 8})]))
     params = stack_params(g.params)
     fn = batch_rollout(g.static)
     m, _ = fn(g.worlds, g.tables, params)
@@ -307,7 +307,7 @@ def test_poisoned_run_leaves_its_batch_bit_identical(batch, leaf, value):
     m = jax.device_get(m)
     for k in m0:
         a, b = np.asarray(m[k]), np.asarray(m0[k])
-        assert np.array_equal(a[[0, 2]], b[[0, 2]], equal_nan=True), k
+        assert np.array_equal(np.delete(a, 1, 0), np.delete(b, 1, 0), equal_nan=True), k
 
 
 @pytest.mark.parametrize("leaf, value", POISONS)
@@ -318,4 +318,4 @@ def test_poisoned_run_is_flagged_nonfinite(batch, leaf, value):
     status = np.asarray(m["status"])
     assert status[1] & STATUS_NONFINITE
     assert "nonfinite" in run_metrics(m, 1)["status"]
-    assert not status[0] & STATUS_NONFINITE and not status[2] & STATUS_NONFINITE
+    assert not np.any(np.delete(status, 1) & STATUS_NONFINITE)
