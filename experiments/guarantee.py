@@ -50,23 +50,23 @@ def main(argv=None) -> None:
         for robot, e in res["summary"]["robots"].items():
             rows.append({"case": name, "robot": robot, "runs": e["runs"],
                          "collisions": e["collided"]["count"],
-                         "collision_rate_wilson95": e["collided"]["wilson95"],
+                         "collision_rate_ci95": e["collided"]["ci95"],
+                         "collision_rate_upper95": e["collided"]["upper95"],
                          "certified": e["certified"]["count"],
-                         "certified_wilson95": e["certified"]["wilson95"],
+                         "certified_ci95": e["certified"]["ci95"],
                          "certified_and_collided": e["certified_and_collided"]["count"],
                          "goal_rate": e["reached_goal"]["rate"],
                          "mean_p1_violation_frac": sum(p1[robot]) / len(p1[robot]),
                          "min_true_h": min(r["min_true_h"] for r in res["rows"]
                                            if r["robot"] == robot)})
     write_json(out / "guarantee.json", rows)
-    md = ["| case | robot | runs | collisions (Wilson 95 %) | certified (Wilson 95 %) | "
-          "certified and collided | goal rate | P1 violation (steps) | min true h [m] |",
-          "|---|---|---|---|---|---|---|---|---|"]
+    md = ["| case | robot | runs | collisions (exact one-sided 95 % upper bound) | certified "
+          "(exact 95 %) | certified and collided | goal rate | P1 violation (steps) | "
+          "min true h [m] |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lo, hi = r["collision_rate_wilson95"]
-        clo, chi = r["certified_wilson95"]
+        clo, chi = r["certified_ci95"]
         md.append(f"| {r['case']} | {r['robot'].upper()} | {r['runs']} | {r['collisions']} "
-                  f"([{100 * lo:.2f}, {100 * hi:.2f}] %) | {r['certified']} "
+                  f"(<= {100 * r['collision_rate_upper95']:.2f} %) | {r['certified']} "
                   f"([{100 * clo:.1f}, {100 * chi:.1f}] %) | {r['certified_and_collided']} | "
                   f"{100 * r['goal_rate']:.1f} % | "
                   f"{100 * r['mean_p1_violation_frac']:.2f} % | {r['min_true_h']:.3f} |")

@@ -1,5 +1,6 @@
 """The per-run certificate: bit bookkeeping, and which runs each precondition voids. Costs about
-15 s (25 s on a busier machine), nearly all in the one batched run of :data:`CASES`."""
+10 s, nearly all in the two batched runs of :data:`CASES` (the shared 8-run program; the
+uncertified tables' build)."""
 
 
 import numpy as np
@@ -22,7 +23,7 @@ def test_bits_round_trip_and_every_precondition_is_named():
         cert.failed_bits(p1=True)
 
 
-# one batch, one compilation: a short run next to the first Gap opening under each setting
+# a short run next to the first Gap opening under each setting
 CASES = {
     "baseline": ({"perception.noise_trunc": 3.0}, []),
     "untruncated": ({}, ["noise_truncated"]),
@@ -37,10 +38,17 @@ CASES = {
 
 @pytest.fixture(scope="module")
 def runs():
-    base = {"sim.horizon": 2.0, "world.start": [2.6, 0.3], "world.n_pairs": 16,
-            "robot.name": "r1"}
-    cfgs = [schema.replace(schema.Config(), **(base | ch)) for ch, _ in CASES.values()]
-    return dict(zip(CASES, (r.metrics for r in engine.run_configs(cfgs)), strict=True))
+    """Each case's metrics: the certified-table cases in one batch, the uncertified one in
+    another (one world per batch: the program every 8-run gap-world batch runs)."""
+    base = {"sim.horizon": 2.0, "world.start": [2.6, 0.3], "robot.name": "r1"}
+    cfgs = {case: schema.replace(schema.Config(), **(base | ch))
+            for case, (ch, _) in CASES.items()}
+    out = {}
+    for certified in (True, False):
+        part = [c for c in cfgs if cfgs[c].world.certified == certified]
+        out |= zip(part, (r.metrics for r in engine.run_configs([cfgs[c] for c in part])),
+                   strict=True)
+    return out
 
 
 @pytest.mark.parametrize("case", list(CASES))
@@ -57,7 +65,7 @@ def test_each_precondition_voids_exactly_its_runs(runs, case):
         assert "below_beta_100" in m["status"]
 
 
-def test_seed_summary_gives_the_certified_rate_a_wilson_interval():
+def test_seed_summary_gives_the_certified_rate_an_exact_interval():
     rows = [{k: 0.0 for k in report.METRIC_KEYS + ("final_progress", "mean_margin")}
             | {"certified": c, "reached_goal": True, "collided": False} for c in (1, 1, 1, 0)]
     s = report.seed_summary(rows)

@@ -9,6 +9,7 @@ import csv
 import dataclasses
 import json
 import math
+import re
 
 import jax
 import numpy as np
@@ -17,8 +18,7 @@ import pytest
 from calm_jax.cli import study as cli_study
 from calm_jax.config import schema
 from calm_jax.core import tree
-from calm_jax.run import engine, study
-from calm_jax.run.intervals import wilson_interval
+from calm_jax.run import engine, stats, study
 from calm_jax.run.report import METRIC_KEYS
 from calm_jax.sim.rollout import TRACES
 from calm_jax.worlds.builders import random_cluttered_world
@@ -26,7 +26,9 @@ from calm_jax.worlds.world import narrowest_opening
 
 SC = schema.StudyConf(n=12, robots=["r0", "r1", "r2"], seeds_per_world=2, world_seed=5, seed=3,
                  chunk_worlds=1, table_batch=1)
-BASE = schema.replace(schema.Config(), **{"sim.horizon": 2.0, "world.n_pairs": 8})
+BASE = schema.replace(schema.Config(), **{"sim.horizon": 2.0, "world.n_pairs": 16})
+"""(The studies' n_pairs: the program of tests/test_guarantee.py's small study, one world and
+6 runs per chunk, whatever the horizon.)"""
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +60,7 @@ def test_tiny_study_writes_csv_summary_and_figure(tiny):
     assert s["runs"] == 12 and s["worlds"] == 2 and set(s["robots"]) == {"r0", "r1", "r2"}
     for e in s["robots"].values():
         assert e["runs"] == 4
-        lo, hi = e["reached_goal"]["wilson95"]
+        lo, hi = e["reached_goal"]["ci95"]
         assert 0.0 <= lo <= e["reached_goal"]["rate"] <= hi <= 1.0
         assert e["collided"]["count"] == 0
         assert set(METRIC_KEYS) <= set(e["metrics"])
@@ -136,11 +138,37 @@ def test_a_study_where_no_world_can_be_built_exits_1_with_the_reasons(monkeypatc
     assert "no run could run" in err and (tmp_path / study.CSV_FILE).exists()
 
 
-def test_wilson_interval_known_values():
-    lo, hi = wilson_interval(5, 10)
-    assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
-    assert wilson_interval(0, 4)[0] == 0.0
-    assert wilson_interval(0, 0) is None
+def test_summary_figures_and_their_methods(tiny):
+    """Exact rates with the collision upper bound, means with an interval over worlds, the
+    robots paired on the same worlds and noise seeds (tests/test_stats.py checks each method
+    against an independent computation)."""
+    s = tiny[0]["summary"]
+    for e in s["robots"].values():
+        col = e["collided"]
+        assert col["upper95"] == pytest.approx(1 - 0.05 ** (1 / 4)) and "one-sided" in \
+            col["upper_method"]
+        assert e["reached_goal"]["method"] == stats.METHODS["rate"]
+        assert e["metrics"]["min_true_h"]["method"] == stats.METHODS["clustered"]
+    assert set(s["paired"]) == {"r1-r0", "r2-r0"}
+    d = s["paired"]["r2-r0"]["reached_goal"]
+    assert d["n"] == 4 and d["method"] == stats.METHODS["paired"]
+    rows = {(r["robot"], r["world_seed"], r["noise_seed"]): r for r in tiny[0]["rows"]}
+    diffs = [float(rows[("r2", w, n)]["reached_goal"]) - float(rows[("r0", w, n)]["reached_goal"])
+             for (rb, w, n) in rows if rb == "r2"]
+    assert d["mean_difference"] == pytest.approx(np.mean(diffs))
+
+
+def test_console_line_quotes_figures_as_a_reader_would(tmp_path, capsys):
+    """The study command's summary: rates as '<count> = <percent> % [<lo>, <hi>]' with one
+    decimal, the collision bound, the paired comparisons and the methods (the tiny study's
+    program: no new compile)."""
+    cfg = schema.replace(BASE, study=dataclasses.replace(SC, out=str(tmp_path), figure=False))
+    cli_study.study_app(cfg)
+    err = capsys.readouterr().err
+    assert re.search(r"r2: 4 runs; goal \d = \d+\.\d % \[\d+\.\d, \d+\.\d\]; collisions "
+                     r"0 = 0\.0 % \[0\.0, 60\.2\] \(<= 52\.7 %\)", err), err
+    assert "r2 - r0 on the same worlds and seeds: " in err and "(4 pairs" in err
+    assert "Clopper-Pearson" in err and "bootstrap over worlds" in err
 
 
 def test_bad_study_config_is_an_error_before_compiling():

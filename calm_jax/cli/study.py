@@ -15,7 +15,7 @@ from hydra.core.hydra_config import HydraConfig
 from calm_jax.cli import extras
 from calm_jax.config import schema
 from calm_jax.io.files import check_output_dir
-from calm_jax.run import runtime
+from calm_jax.run import runtime, stats
 from calm_jax.run.study import run_study, write_study
 
 
@@ -38,16 +38,57 @@ def study_app(cfg) -> None:
         sys.exit(1)
 
 
+def _pct(x: float | None) -> str:
+    """A proportion in percent as a reader quotes it: 0.2154 -> '21.5', 0 -> '0.0', below
+    0.1 % two significant figures (0.0003 -> '0.03'); None -> 'n/a'."""
+    if x is None:
+        return "n/a"
+    return f"{100 * x:.1f}" if x == 0 or x >= 0.001 else f"{100 * x:.2g}"
+
+
+def _rate_text(e: dict) -> str:
+    """'716 of 3333 = 21.5 % [20.1, 22.9]' (the exact 95 % interval), plus '(<= 0.09 %)', the
+    one-sided upper bound, where the rate has one."""
+    lo, hi = e["ci95"] or (None, None)
+    text = f"{e['count']} = {_pct(e['rate'])} % [{_pct(lo)}, {_pct(hi)}]"
+    if "upper95" in e:
+        text += f" (<= {_pct(e['upper95'])} %)"
+    return text
+
+
+def _value_text(mean: float | None, ci: list | None, unit: str) -> str:
+    """'0.412 m [0.398, 0.427]' (3 significant figures; no interval: the mean alone)."""
+    if mean is None:
+        return "n/a"
+    return f"{mean:.3g}{unit}" + (f" [{ci[0]:.3g}, {ci[1]:.3g}]" if ci else "")
+
+
 def _print_summary(s: dict, paths: dict) -> None:
-    """The console summary of a study (stderr): per robot, then timing and failed worlds."""
+    """The console summary of a study (stderr): per robot its rates and c_eff, the paired
+    comparisons, the methods, then timing and failed worlds."""
     for robot, e in s["robots"].items():
-        g, col, cert = e["reached_goal"], e["collided"], e["certified"]
         ce = e["metrics"].get("c_eff", {})
-        print(f"{robot}: {e['runs']} runs, goal {g['count']} ({100 * (g['rate'] or 0):.1f}%, "
-              f"95% {g['wilson95']}), collisions {col['count']}, certified {cert['count']} "
-              f"(95% {cert['wilson95']}; collided while certified: "
-              f"{e['certified_and_collided']['count']}), c_eff mean {ce.get('mean')}",
+        print(f"{robot}: {e['runs']} runs; goal {_rate_text(e['reached_goal'])}; collisions "
+              f"{_rate_text(e['collided'])}; certified {_rate_text(e['certified'])}, collided "
+              f"while certified {_rate_text(e['certified_and_collided'])}; c_eff "
+              f"{_value_text(ce.get('mean'), ce.get('ci95'), ' m')}", file=sys.stderr)
+    for pair, cmp in s["paired"].items():
+        parts = []
+        for metric, unit, scale in (("c_eff", " m", 1), ("t_goal", " s", 1),
+                                    ("reached_goal", " pp", 100)):
+            d = cmp[metric]
+            if d["mean_difference"] is None:
+                continue
+            ci = [scale * x for x in d["ci95"]] if d["ci95"] else None
+            p = "" if d["p_signed_rank"] is None else f", p {d['p_signed_rank']:.2g}"
+            parts.append(f"{metric} {_value_text(scale * d['mean_difference'], ci, unit)} "
+                         f"({d['n']} pairs{p})")
+        print(f"{pair.replace('-', ' - ')} on the same worlds and seeds: " + "; ".join(parts),
               file=sys.stderr)
+    print(f"(95 % intervals: rates exact Clopper-Pearson, '<=' the one-sided upper bound; means "
+          f"a bootstrap over worlds ({stats.BOOTSTRAP_RESAMPLES} resamples); differences "
+          "paired t, p the Wilcoxon signed-rank test; summary.json names each figure's method)",
+          file=sys.stderr)
     t = s["timing"]
     print(f"wall {t['wall_s']:.1f} s, {t['runs_per_s']:.1f} runs/s, peak RSS "
           f"{t['peak_rss_mib']:.0f} MiB; wrote {', '.join(str(p) for p in paths.values())}",

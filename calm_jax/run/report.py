@@ -11,7 +11,7 @@ import numpy as np
 from calm_jax.config import schema
 from calm_jax.model.certificate import failed_names
 from calm_jax.model.status import status_names
-from calm_jax.run.intervals import wilson_interval
+from calm_jax.run import stats
 
 METRIC_KEYS = ("reached_goal", "collided", "min_true_h", "c_eff", "cbf_active_frac",
                "mean_intervention", "t_goal", "n_switches", "mean_beta", "infeasible_steps",
@@ -19,7 +19,7 @@ METRIC_KEYS = ("reached_goal", "collided", "min_true_h", "c_eff", "cbf_active_fr
 """The per-run metrics (docs/design.md, 'Metrics') and ``certified`` (plus identifying fields
 added per job, and ``certificate``: the names of the guarantee's preconditions that failed)."""
 PROPORTIONS = ("reached_goal", "collided", "certified")
-"""Boolean metrics: their seed summary is a rate with a Wilson interval."""
+"""Boolean metrics: their summary is a rate with an exact (Clopper-Pearson) interval."""
 EXTRA_KEYS = ("final_progress", "mean_margin")
 """Per-run diagnostics written beside the metric keys (and summarised over seeds)."""
 OBJECTIVE_KEYS = METRIC_KEYS + EXTRA_KEYS
@@ -60,24 +60,33 @@ def run_metrics(m: dict, i: int) -> dict:
     return out
 
 
-def seed_summary(rows: list[dict]) -> dict:
-    """Mean and 95% interval of every metric over a job's seeds: Wilson for the proportions
-    (:data:`PROPORTIONS`), the normal approximation for the rest."""
+def seed_summary(rows: list[dict], clusters: list | None = None) -> dict:
+    """Mean and 95 % interval of every metric over runs (a job's seeds; a study's runs of one
+    robot), each with its ``method`` (:mod:`calm_jax.run.stats`): exact Clopper-Pearson for
+    the proportions (:data:`PROPORTIONS`), and for the other means Student's t, or, given
+    ``clusters`` (each run's world), a bootstrap over the clusters. ``ci95`` is None where
+    no interval exists (fewer than 2 runs or clusters; a non-finite value among them);
+    non-finite values (c_eff with no opening passed) count in ``n`` and ``mean`` only."""
     out = {}
     for k in METRIC_KEYS + EXTRA_KEYS:
         vals = np.array([np.nan if r[k] is None else float(r[k]) for r in rows])
-        ok = vals[~np.isnan(vals)]
+        keep = ~np.isnan(vals)
+        ok = vals[keep]
         if len(ok) == 0:
-            out[k] = {"mean": None, "ci95": None, "n": 0}
+            out[k] = {"mean": None, "ci95": None, "n": 0, "method": None}
             continue
+        entry = {"mean": float(ok.mean()), "n": len(ok)}
         if k in PROPORTIONS:
-            out[k] = {"mean": float(ok.mean()), "ci95": wilson_interval(int(ok.sum()), len(ok)),
-                      "n": len(ok)}
-            continue
-        with np.errstate(invalid="ignore"):  # inf values (c_eff with no opening passed)
-            half = 1.96 * ok.std(ddof=1) / math.sqrt(len(ok)) if len(ok) > 1 else 0.0
-        out[k] = {"mean": float(ok.mean()), "ci95": [float(ok.mean() - half),
-                                                     float(ok.mean() + half)], "n": len(ok)}
+            entry |= {"ci95": stats.rate_interval(int(ok.sum()), len(ok)),
+                      "method": stats.METHODS["rate"]}
+        elif not np.all(np.isfinite(ok)):
+            entry |= {"ci95": None, "method": None}
+        elif clusters is None:
+            entry |= {"ci95": stats.mean_interval(ok), "method": stats.METHODS["mean"]}
+        else:
+            entry |= {"ci95": stats.clustered_mean_interval(ok, np.asarray(clusters)[keep]),
+                      "method": stats.METHODS["clustered"]}
+        out[k] = entry
     return out
 
 

@@ -15,9 +15,10 @@ chunk: ``chunk_worlds * nx * ny * K * 3 * n_pairs`` floats of tables plus the ro
 ``chunk_worlds * seeds_per_world * len(robots)`` runs.
 
 Outputs (atomic): ``runs.csv`` (one row per run), ``summary.json`` (per robot: goal and
-collision rates with Wilson 95% intervals, means with 95% intervals of every metric, timing and
-peak memory) and ``study.png`` (distributions of c_eff, time to goal and min true h per robot,
-and the goal rate against the world's narrowest opening). Progress (runs done, runs/s, ETA)
+collision rates with exact 95% intervals, means with 95% intervals of every metric; paired
+comparisons of the robots; timing and peak memory) and ``study.png`` (distributions of c_eff,
+time to goal and min true h per robot, and the goal rate against the world's narrowest
+opening). Progress (runs done, runs/s, ETA)
 goes to stderr.
 """
 
@@ -45,9 +46,8 @@ from calm_jax.dynamics import SINGLE_INTEGRATOR, Dynamics
 from calm_jax.io import plots
 from calm_jax.io.files import write_atomic, write_json
 from calm_jax.model.lipschitz import LipschitzTables, build_tables
-from calm_jax.run import report, runtime
+from calm_jax.run import report, runtime, stats
 from calm_jax.run.engine import Engine, compile_count
-from calm_jax.run.intervals import wilson_interval
 from calm_jax.run.runtime import peak_rss_mib
 from calm_jax.worlds.builders import random_cluttered_world, random_world_problems
 from calm_jax.worlds.world import World, narrowest_opening
@@ -267,28 +267,65 @@ def run_study(cfg: schema.Config, sc: schema.StudyConf | None = None, *,
     return {"rows": rows, "summary": summary}
 
 
+RATES = {"reached_goal": lambda r: r["reached_goal"], "collided": lambda r: r["collided"],
+         "certified": lambda r: r["certified"],
+         "certified_and_collided": lambda r: r["certified"] and r["collided"],
+         "deadlocked": lambda r: "deadlocked" in r["status"],
+         "timeout": lambda r: "timeout" in r["status"]}
+"""The per-robot rates of a study's summary."""
+SAFETY_RATES = ("collided", "certified_and_collided")
+"""Rates a safety claim quotes: they also get the exact one-sided upper bound (``upper95``)."""
+PAIRED_METRICS = ("c_eff", "t_goal", "reached_goal")
+"""Metrics compared between robots on the same worlds and noise seeds (``paired``)."""
+
+
+def _rate(k: int, n: int, safety: bool) -> dict:
+    out = {"count": k, "rate": k / n if n else None, "ci95": stats.rate_interval(k, n),
+           "method": stats.METHODS["rate"]}
+    if safety:
+        out |= {"upper95": stats.rate_upper_bound(k, n), "upper_method": stats.METHODS["upper"]}
+    return out
+
+
+def paired_comparisons(rows: list[dict], robots: list[str]) -> dict:
+    """Every robot against the first (the baseline) on the runs they share, matched by
+    (world seed, noise seed): ``{"r2-r0": {metric: stats.paired_difference}}`` for
+    :data:`PAIRED_METRICS` (``reached_goal`` as 0 / 1; ``t_goal`` over the pairs where both
+    reached the goal)."""
+    by = {(r["robot"], r["world_seed"], r["noise_seed"]): r for r in rows
+          if r["status"] != ["world_failed"]}
+    base, out = robots[0], {}
+
+    def values(rb, keys, metric):
+        return [np.nan if by[(rb, *k)][metric] is None else float(by[(rb, *k)][metric])
+                for k in keys]
+
+    for robot in robots[1:]:
+        keys = [(w, s) for (rb, w, s) in by if rb == robot and (base, w, s) in by]
+        out[f"{robot}-{base}"] = {m: stats.paired_difference(values(robot, keys, m),
+                                                             values(base, keys, m))
+                                  for m in PAIRED_METRICS}
+    return out
+
+
 def summarize(rows: list[dict], sc: schema.StudyConf, base: schema.Config, timing: dict) -> dict:
-    """Per-robot goal / collision / deadlock counts with Wilson 95% intervals and the means
-    with 95% intervals (report.seed_summary) of every metric, plus the study's settings."""
+    """Per robot: the :data:`RATES` with exact intervals (and upper bounds for
+    :data:`SAFETY_RATES`), the mean of every metric with a bootstrap interval over worlds
+    (report.seed_summary); the paired comparisons of the robots (:func:`paired_comparisons`);
+    the study's settings. Each figure names its method (:mod:`calm_jax.run.stats`)."""
     per_robot = {}
     for robot in sc.robots:
         rr = [r for r in rows if r["robot"] == robot and r["status"] != ["world_failed"]]
         n = len(rr)
         entry = {"runs": n}
-        for name, hit in (("reached_goal", lambda r: r["reached_goal"]),
-                          ("collided", lambda r: r["collided"]),
-                          ("certified", lambda r: r["certified"]),
-                          ("certified_and_collided", lambda r: r["certified"] and r["collided"]),
-                          ("deadlocked", lambda r: "deadlocked" in r["status"]),
-                          ("timeout", lambda r: "timeout" in r["status"])):
-            k = sum(1 for r in rr if hit(r))
-            entry[name] = {"count": k, "rate": k / n if n else None,
-                           "wilson95": wilson_interval(k, n)}
-        entry["metrics"] = report.seed_summary(rr) if n else {}
+        for name, hit in RATES.items():
+            entry[name] = _rate(sum(1 for r in rr if hit(r)), n, name in SAFETY_RATES)
+        entry["metrics"] = report.seed_summary(rr, [r["world_seed"] for r in rr]) if n else {}
         per_robot[robot] = entry
     narrow = [r["narrowest_opening"] for r in rows if r["narrowest_opening"] is not None]
     return {
         "robots": per_robot,
+        "paired": paired_comparisons(rows, list(sc.robots)),
         "runs": len(rows),
         "worlds": len({r["world_seed"] for r in rows}),
         "failed_worlds": sorted({r["world_seed"] for r in rows

@@ -1,6 +1,6 @@
 # @package _global_
 # Seed study (calm_jax.run.study): robots x random cluttered worlds x noise seeds, in chunks.
-# Run: python -m calm_jax.run.study study.n=10000   (adds +study=seeds; any other override works too)
+# Run: calm-jax-study study.n=10000   (adds +study=seeds; any other override works too)
 # The base config still supplies perception, supervisor, sim and robot gains.
 world:
   name: random  # the study's worlds are random_cluttered_world(study.world_seed + i)
