@@ -87,12 +87,26 @@ REFERENCE_SWEEP = ["robot=r0,r1,r2", "seed=0,1", "sim.horizon=1.0"]
 @pytest.fixture(scope="session")
 def reference_sweep(tmp_path_factory):
     """``calm-jax -m`` of :data:`REFERENCE_SWEEP` with the batched launcher, run once per
-    session: -> (its sweep folder, the CompletedProcess). Tests must not modify the folder
-    (copy it first)."""
-    d = tmp_path_factory.mktemp("reference") / "sweep"
-    p = subprocess.run([CLI, "-m", *REFERENCE_SWEEP, f"hydra.sweep.dir={d}"], cwd=d.parent,
-                       text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, timeout=300)
-    return d, p
+    test run: -> (its sweep folder, the CompletedProcess). The xdist workers share it: the
+    first to ask runs it under a lock in their common temporary folder, the others read its
+    folder and output. Tests must not modify the folder (copy it first)."""
+    import fcntl
+    import json
+
+    root = tmp_path_factory.getbasetemp()
+    if "PYTEST_XDIST_WORKER" in os.environ:  # (a worker's folder: its parent is the run's)
+        root = root.parent
+    d, record = root / "reference" / "sweep", root / "reference" / "process.json"
+    d.parent.mkdir(exist_ok=True)
+    with open(root / "reference.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not record.exists():
+            p = subprocess.run([CLI, "-m", *REFERENCE_SWEEP, f"hydra.sweep.dir={d}"],
+                               cwd=d.parent, text=True, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, timeout=300)
+            record.write_text(json.dumps({"returncode": p.returncode, "stdout": p.stdout}))
+    done = json.loads(record.read_text())
+    return d, subprocess.CompletedProcess([CLI, "-m", *REFERENCE_SWEEP], **done)
 
 
 def _loggers() -> list[logging.Logger]:
@@ -119,6 +133,11 @@ def run_app(monkeypatch):
     saved = {lg: (lg.handlers[:], lg.level, lg.propagate, lg.disabled) for lg in _loggers()}
 
     def run(*overrides: str) -> int:
+        from hydra import version
+
+        # (the app's version base, which importing it sets and a restore of Hydra's state by
+        # an earlier test may have undone: else Hydra changes into each job's folder)
+        version.setbase("1.3")
         monkeypatch.setattr(sys, "argv", ["calm-jax", *overrides])
         schema.register_configs()
         try:

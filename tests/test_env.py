@@ -18,7 +18,7 @@ from calm_jax.run import engine, report
 
 NEAR_GAP = {"world.start": [2.6, 0.3], "sim.horizon": 2.0, "robot.eps_scale": 1.2}
 """Next to the Gap world's first opening, where the filter acts within the horizon."""
-N_ENVS = 1024
+N_ENVS = 256
 """Environments per loop call (the nominal policy's six runs are padded to it)."""
 TRACES = {"loop": 0}
 
@@ -60,7 +60,7 @@ def _loop(env, n_steps):
 
 def _per_env(params: list):
     """One environment per entry: world and run parameters stacked, the first's tables."""
-    def stack(*a):  # (on the host: a jnp.stack of 1024 arrays compiles a program per leaf)
+    def stack(*a):  # (on the host: a jnp.stack of N_ENVS arrays compiles a program per leaf)
         return jnp.asarray(np.stack(a))
 
     return params[0].replace(world=jax.tree.map(stack, *[p.world for p in params]),

@@ -23,11 +23,11 @@ from calm_jax.run import engine
 from calm_jax.run.study import run_study
 
 
-def _study(n_worlds, seeds, horizon):
+def _study(n_worlds, seeds, horizon, chunk_worlds=16):
     cfg = schema.replace(schema.Config(), **{"perception.noise_trunc": 3.0, "sim.horizon": horizon,
                                    "supervisor.betas": [100.0] * 4, "world.n_pairs": 16})
     sc = dataclasses.replace(schema.StudyConf(), robots=["r0", "r1", "r2"], seeds_per_world=seeds,
-                             n=n_worlds * seeds * 3, chunk_worlds=min(n_worlds, 16))
+                             n=n_worlds * seeds * 3, chunk_worlds=chunk_worlds)
     return run_study(cfg, sc, progress=lambda msg: None)
 
 
@@ -43,7 +43,8 @@ def _assert_safe(res):
 
 
 def test_no_collision_under_p1_at_beta_100_small():
-    _assert_safe(_study(n_worlds=4, seeds=2, horizon=20.0))
+    # (a world per chunk: 6 runs, tests/test_study.py's program)
+    _assert_safe(_study(n_worlds=4, seeds=2, horizon=20.0, chunk_worlds=1))
 
 
 @pytest.mark.slow

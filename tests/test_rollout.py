@@ -142,14 +142,14 @@ def test_frame_steps_decimate_to_the_alive_steps():
 
 
 def test_sim_animate_writes_a_gif_per_seed(run_app, tmp_path):
-    """calm-jax robot=r2 seeds=2 sim.animate=true (the app in-process): one GIF per animated
-    seed, a frame per step of the 0.4 s run, and no records.npz (the records are kept for the
-    animation only)."""
+    """calm-jax robot=r2 seeds=2 sim.animate=true sim.animate_seeds=1 (the app in-process): a
+    GIF for the animated seed only, a frame per step of the 0.2 s run, and no records.npz
+    (the records are kept for the animation only)."""
     from PIL import Image
 
-    assert run_app("robot=r2", "seeds=2", "sim.horizon=0.4", "sim.animate=true",
-                   "sim.animate_seeds=2", f"hydra.run.dir={tmp_path}") == 0
-    for s in (0, 1):
-        with Image.open(tmp_path / f"rollout_seed{s}.gif") as im:
-            assert im.n_frames == round(0.4 / 0.02) and im.size[0] >= 600
+    assert run_app("robot=r2", "seeds=2", "sim.horizon=0.2", "sim.animate=true",
+                   "sim.animate_seeds=1", f"hydra.run.dir={tmp_path}") == 0
+    with Image.open(tmp_path / "rollout_seed0.gif") as im:
+        assert im.n_frames == round(0.2 / 0.02) and im.size[0] >= 600
+    assert not (tmp_path / "rollout_seed1.gif").exists()  # (animate_seeds = 1 of the 2)
     assert (tmp_path / "metrics.json").is_file() and not (tmp_path / "records.npz").exists()

@@ -11,9 +11,7 @@ with what differs from a console script's fresh process set as it would be there
   does not depend on what the session compiled before. Off, the sweep may reuse programs
   compiled in this process (cheaper, for a test that does not count compilations);
 - the working directory: the given folder (a subprocess's ``cwd``);
-- Hydra's version base 1.3, which importing the app sets (``@hydra.main(version_base="1.3")``)
-  and a test's restore of Hydra's global state may have undone since (then Hydra would change
-  the working directory into every job folder, as version base 1.1 does).
+- Hydra's version base 1.3 (``run_app`` sets it, as importing the app does).
 
 What a console script also does and this does not: the persistent XLA cache and the host
 device split (``runtime.setup_process``; results are unaffected for sweeps under
@@ -66,11 +64,8 @@ def console_run(run_app, capsys, *overrides: str, cwd: Path,
                 fresh_compiles: bool = True) -> Run:
     """``calm-jax *overrides`` run in this process as the console script would run it (see the
     module docstring), in folder ``cwd``; -> its exit code and output."""
-    from hydra import version
-
     from calm_jax.run import engine
 
-    version.setbase("1.3")  # (run_app restores Hydra's global state when the test ends)
     capsys.readouterr()  # (drop what the test printed before)
     before = (os.getcwd(), jax.config.jax_enable_x64, engine.batch_rollout,
               os.environ.get("XLA_FLAGS"))
