@@ -1,8 +1,7 @@
 """The batched rollout: smoke checks for every scenario, determinism across batching, one
-compilation per static shape, and the paper's qualitative Gap-world result. Six compiles of
+compilation per static shape, and the paper's qualitative Gap-world result. Five compiles of
 the rollout, each for a property that needs its own program (records in two worlds, batches
-of 8 and 16, the full-length scan, tiling, the animation's records): about 60 s on one
-core."""
+of 8 and 16, the tiled full-length scan, the animation's records): about 55 s on one core."""
 
 import math
 
@@ -106,8 +105,9 @@ def test_gap_world_paper_result(gap_e1):
 
 def test_early_exit_and_tiling_match_the_full_horizon_scan():
     """Stopping once every run is done changes no metric (a done run's state is frozen), nor
-    does running the batch tile by tile (here 4 tiles of 2 runs, each with its own exit). The
-    early-exit program is the one every 8-run gap-world batch runs (shared)."""
+    does running the batch tile by tile: the early-exit loop on the whole batch (the program
+    every 8-run gap-world batch runs) against the full-horizon scan in 4 tiles of 2 runs (one
+    new program for both properties; the early-exit loop is tiled by the same wrapper)."""
     import dataclasses
 
     from calm_jax.sim.rollout import batch_rollout
@@ -117,18 +117,16 @@ def test_early_exit_and_tiling_match_the_full_horizon_scan():
     g = engine.Engine().build_group(engine.validated_jobs(cfgs))
     params = stack_params(g.params)
     fast, _ = batch_rollout(g.static)(g.worlds, g.tables, params)
-    full, _ = batch_rollout(dataclasses.replace(g.static, n_steps=1200))(
+    full, _ = batch_rollout(dataclasses.replace(g.static, n_steps=1200, tile=2))(
         g.worlds, g.tables, params)
-    tiled, _ = batch_rollout(dataclasses.replace(g.static, tile=2))(g.worlds, g.tables, params)
     assert np.asarray(fast["deadlocked"]).any() and np.asarray(fast["reached_goal"]).any()
     for k in METRIC_KEYS + ("status", "soft_time", "soft_violation"):
-        a, b, t = np.asarray(fast[k]), np.asarray(full[k]), np.asarray(tiled[k])
+        a, b = np.asarray(fast[k]), np.asarray(full[k])
         if k.startswith("soft_"):  # float sums whose order XLA may fuse differently per
             # program and batch shape: equal to rounding; every metric is bit-identical
-            assert np.allclose(a, b, rtol=1e-9) and np.allclose(a, t, rtol=1e-9), k
+            assert np.allclose(a, b, rtol=1e-9), k
         else:
             assert np.array_equal(a, b, equal_nan=True), k
-            assert np.array_equal(a, t, equal_nan=True), k
 
 
 def test_frame_steps_decimate_to_the_alive_steps():
