@@ -80,6 +80,11 @@ def test_paired_difference():
     assert out["ci95"] == pytest.approx(stats.mean_interval(d), rel=1e-12)
     assert out["p_signed_rank"] == pytest.approx(_exact_signed_rank_p(d), rel=1e-9)
     assert out["ci95"][1] < 0  # b is larger: the interval excludes 0
+    worlds = np.repeat([0, 1, 2, 3, 4], 2)  # pairs in the same world: the bootstrap over worlds
+    by_world = stats.paired_difference(a, b, worlds)
+    assert by_world["ci95"] == stats.clustered_mean_interval(a - b, worlds)
+    assert by_world["method"] == stats.METHODS["paired_clustered"]
+    assert by_world["p_signed_rank"] == out["p_signed_rank"]
     same = stats.paired_difference([1.0, 2.0, 3.0], [1.0, 2.0, 3.0])
     assert same["p_signed_rank"] == 1.0 and same["ci95"] == [0.0, 0.0]
     assert stats.paired_difference([1.0], [2.0])["p_signed_rank"] is None

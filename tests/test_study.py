@@ -151,7 +151,7 @@ def test_summary_figures_and_their_methods(tiny):
         assert e["metrics"]["min_true_h"]["method"] == stats.METHODS["clustered"]
     assert set(s["paired"]) == {"r1-r0", "r2-r0"}
     d = s["paired"]["r2-r0"]["reached_goal"]
-    assert d["n"] == 4 and d["method"] == stats.METHODS["paired"]
+    assert d["n"] == 4 and d["method"] == stats.METHODS["paired_clustered"]
     rows = {(r["robot"], r["world_seed"], r["noise_seed"]): r for r in tiny[0]["rows"]}
     diffs = [float(rows[("r2", w, n)]["reached_goal"]) - float(rows[("r0", w, n)]["reached_goal"])
              for (rb, w, n) in rows if rb == "r2"]

@@ -86,8 +86,9 @@ def _print_summary(s: dict, paths: dict) -> None:
         print(f"{pair.replace('-', ' - ')} on the same worlds and seeds: " + "; ".join(parts),
               file=sys.stderr)
     print(f"(95 % intervals: rates exact Clopper-Pearson, '<=' the one-sided upper bound; means "
-          f"a bootstrap over worlds ({stats.BOOTSTRAP_RESAMPLES} resamples); differences "
-          "paired t, p the Wilcoxon signed-rank test; summary.json names each figure's method)",
+          f"and differences a bootstrap over worlds ({stats.BOOTSTRAP_RESAMPLES} resamples); p the "
+          "Wilcoxon signed-rank test of the paired differences; summary.json names each "
+          "figure's method)",
           file=sys.stderr)
     t = s["timing"]
     print(f"wall {t['wall_s']:.1f} s, {t['runs_per_s']:.1f} runs/s, peak RSS "

@@ -10,8 +10,8 @@ how each of its numbers was made:
   percentile bootstrap over worlds (``scipy.stats.bootstrap`` of the ratio of the resampled
   worlds' sums to their run counts);
 - robot A against robot B on the same worlds and noise seeds (a study's common random
-  numbers): the mean paired difference with its t interval, and the Wilcoxon signed-rank
-  test of the differences.
+  numbers): the mean paired difference with its interval (t, or the bootstrap over worlds),
+  and the Wilcoxon signed-rank test of the differences.
 """
 
 from __future__ import annotations
@@ -33,6 +33,9 @@ METHODS = {
     "mean": "Student t, 95 %, n - 1 degrees of freedom",
     "clustered": f"percentile bootstrap over worlds, 95 %, {BOOTSTRAP_RESAMPLES} resamples",
     "paired": "paired differences: Student t 95 % interval; Wilcoxon signed-rank p",
+    "paired_clustered": f"paired differences: percentile bootstrap over worlds, 95 %, "
+                        f"{BOOTSTRAP_RESAMPLES} resamples; Wilcoxon signed-rank p (pairs "
+                        "taken as independent)",
 }
 
 
@@ -97,17 +100,24 @@ def clustered_mean_interval(values: Sequence[float], clusters: Sequence, level: 
     return [float(res.confidence_interval.low), float(res.confidence_interval.high)]
 
 
-def paired_difference(a: Sequence[float], b: Sequence[float], level: float = LEVEL
-                      ) -> dict:
+def paired_difference(a: Sequence[float], b: Sequence[float], clusters: Sequence | None = None,
+                      level: float = LEVEL) -> dict:
     """A against B on matched runs (entry i of each): the pairs where both are finite, their
-    mean difference ``a - b`` with its t interval, and the two-sided Wilcoxon signed-rank
-    p-value of the differences (1 where every difference is 0; None with fewer than 2
-    pairs). -> {"n", "mean_difference", "ci95", "p_signed_rank", "method"}."""
+    mean difference ``a - b`` with its interval (Student t; given each pair's cluster, a
+    study's world, the bootstrap over clusters of :func:`clustered_mean_interval`), and the
+    two-sided Wilcoxon signed-rank p-value of the differences (1 where every difference is 0;
+    None with fewer than 2 pairs). -> {"n", "mean_difference", "ci95", "p_signed_rank",
+    "method"}."""
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     ok = np.isfinite(a) & np.isfinite(b)
     d = a[ok] - b[ok]
+    if clusters is None:
+        ci, method = mean_interval(d, level), METHODS["paired"]
+    else:
+        ci = clustered_mean_interval(d, np.asarray(clusters)[ok], level)
+        method = METHODS["paired_clustered"]
     out = {"n": int(len(d)), "mean_difference": float(d.mean()) if len(d) else None,
-           "ci95": mean_interval(d, level), "p_signed_rank": None, "method": METHODS["paired"]}
+           "ci95": ci, "p_signed_rank": None, "method": method}
     if len(d) >= 2:
         if np.all(d == 0):
             out["p_signed_rank"] = 1.0

@@ -289,7 +289,8 @@ def _rate(k: int, n: int, safety: bool) -> dict:
 
 def paired_comparisons(rows: list[dict], robots: list[str]) -> dict:
     """Every robot against the first (the baseline) on the runs they share, matched by
-    (world seed, noise seed): ``{"r2-r0": {metric: stats.paired_difference}}`` for
+    (world seed, noise seed), intervals by a bootstrap over worlds:
+    ``{"r2-r0": {metric: stats.paired_difference}}`` for
     :data:`PAIRED_METRICS` (``reached_goal`` as 0 / 1; ``t_goal`` over the pairs where both
     reached the goal)."""
     by = {(r["robot"], r["world_seed"], r["noise_seed"]): r for r in rows
@@ -302,8 +303,9 @@ def paired_comparisons(rows: list[dict], robots: list[str]) -> dict:
 
     for robot in robots[1:]:
         keys = [(w, s) for (rb, w, s) in by if rb == robot and (base, w, s) in by]
+        worlds = [w for w, _ in keys]
         out[f"{robot}-{base}"] = {m: stats.paired_difference(values(robot, keys, m),
-                                                             values(base, keys, m))
+                                                             values(base, keys, m), worlds)
                                   for m in PAIRED_METRICS}
     return out
 
