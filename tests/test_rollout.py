@@ -151,3 +151,13 @@ def test_sim_animate_writes_a_gif_per_seed(run_app, tmp_path):
         assert im.n_frames == round(0.2 / 0.02) and im.size[0] >= 600
     assert not (tmp_path / "rollout_seed1.gif").exists()  # (animate_seeds = 1 of the 2)
     assert (tmp_path / "metrics.json").is_file() and not (tmp_path / "records.npz").exists()
+
+
+def test_records_need_the_scan():
+    """Per-step records exist only in the fixed-length scan (no compile: the check is at
+    construction)."""
+    from calm_jax.sim.params import Static
+
+    with pytest.raises(ValueError, match="Static.record = True needs the fixed-length scan"):
+        Static(record=True)
+    assert Static(record=True, n_steps=20).n_steps == 20

@@ -38,7 +38,7 @@ MAX_CHUNK = 4096
 MIN_CHUNK = 8
 """Fewest runs per compiled call: a one-job run and every sweep of up to this many runs share
 one program (and its persistent-cache entry); a run alone costs about as much as 8 side by
-side next to the compile (docs/performance.md)."""
+side next to the compile (docs/design.md, "Performance choices")."""
 REUSE_FACTOR = 8
 """A batch is padded up to a size already compiled for its signature when that is at most this
 many times its own padded size (a sweeper's last, smaller batch of trials: no recompile)."""

@@ -59,3 +59,8 @@ class Static:
     record: bool = False  # per-step records (B, n_steps, ...): needs the scan
     tile: int = 1024  # batches of several tiles run tile by tile (see batch_rollout)
     dynamics: Dynamics = SINGLE_INTEGRATOR
+
+    def __post_init__(self):
+        if self.record and self.n_steps is None:
+            raise ValueError("Static.record = True needs the fixed-length scan: set n_steps "
+                             "(the early-exit loop keeps no per-step records)")

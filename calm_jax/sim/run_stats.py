@@ -134,9 +134,9 @@ def finish_frozen(r: RunStats, s: SimState, world: World, p: RunParams, st: Stat
     within its horizon (its state is frozen, so every remaining step adds the same)."""
     left = jnp.maximum(p.n_steps - s.t, 0) * st.dt
     h = clearances(s.x, world, st.dynamics)
-    p = st.dynamics.position(s.x)
+    pos = st.dynamics.position(s.x)
     return r.replace(
-        soft_time=r.soft_time + left * soft_time_rate(route_progress(p, world.route), world),
+        soft_time=r.soft_time + left * soft_time_rate(route_progress(pos, world.route), world),
         soft_violation=r.soft_violation + left * soft_violation_rate(h))
 
 
