@@ -15,7 +15,7 @@ from calm_jax.model.lipschitz import active_window, envelope, window_size
 
 
 def test_global_constants_match_the_analytic_values(gap, gap_tables):
-    L = np.asarray(gap_tables.global_L)[np.asarray(gap.obstacle_mask)]
+    L = np.asarray(gap_tables.global_L)[0][np.asarray(gap.obstacle_mask)]  # the one speed bin
     R = np.asarray(gap.barrier_radii)[np.asarray(gap.obstacle_mask)]
     assert np.allclose(L[:, 0], 0.0)  # L_f h = 0 for the single integrator
     assert np.allclose(L[:, 1], 1.0 / R, rtol=1e-6)  # sup ||D grad h|| = 1/R on the safe set
@@ -105,10 +105,10 @@ def test_low_percentiles_shrink_the_envelope(gap_tables):
 @given(x=st.floats(-1.9, 29.9), y=st.floats(-4.9, 4.9), hw=st.floats(0.0, 0.7),
        beta=st.floats(1.0, 100.0))
 def test_envelope_is_the_linear_percentile_over_the_active_cells(gap_tables, x, y, hw, beta):
-    """The table layout the envelope reads: slopes (nx, ny, N, K, 3J), sorted along N; the
+    """The table layout the envelope reads: slopes (nx, ny, S, N, K, 3J), sorted along N; the
     envelope is numpy's 'linear' percentile of each active cell's slope set, maxed over the
-    active cells."""
-    slopes = np.asarray(gap_tables.slopes)
+    active cells (the single integrator's one speed bin, S = 1)."""
+    slopes = np.asarray(gap_tables.slopes)[:, :, 0]
     assert np.all(np.diff(slopes, axis=2) >= 0)
     w = window_size(0.5, 0.7)
     xh = jnp.asarray([x, y])

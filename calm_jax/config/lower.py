@@ -8,6 +8,8 @@ compiled rollout, whose window is the largest any of them needs (:func:`window_f
 
 from __future__ import annotations
 
+import math
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -49,11 +51,14 @@ def group_key(cfg: schema.Config) -> tuple:
 
 
 def half_width(cfg: schema.Config) -> float:
-    """Largest half-width of the active-cell box (eq. 12): eps_max * eps_scale + 2 dt times the
-    position's speed bound per axis (v_max for the single integrator)."""
+    """Largest half-width of the active-cell box (eq. 12): eps_max * eps_scale plus the
+    position's two-step reach (:meth:`Dynamics.reach`; 2 dt v_max for the single integrator)
+    at the fastest level, from a speed up to the last speed bin's."""
     pe, dyn = cfg.perception, make_dynamics(cfg.dynamics)
+    v = max(schema.level_speeds(cfg.supervisor))
+    speed = dyn.speed_bins[-1] if math.isfinite(dyn.speed_bins[-1]) else v
     return (pe.confidence * pe.sigma_max * cfg.robot.eps_scale
-            + 2 * cfg.sim.dt * dyn.position_rate(max(schema.level_speeds(cfg.supervisor))))
+            + dyn.reach(v, speed, cfg.sim.dt))
 
 
 def window_for(cfgs: list[schema.Config], cell: float) -> int:

@@ -135,7 +135,9 @@ class DynamicsConf:
     name: str = checked("single_integrator", ("one_of", Ref("calm_jax.dynamics", "DYNAMICS")))
     # Parameters, each read only by the dynamics that has a field of its name
     # (calm_jax.dynamics.parameters); setting one another robot has no use for is an error.
-    lookahead: float = checked(  # unicycle: look-ahead distance l of the barrier point [m]
+    barrier: str | None = checked(  # the CBF (null: the robot's default; validate checks it)
+        None, ("cross", "dynamics.name"), "")
+    lookahead: float = checked(  # unicycle: look-ahead distance l of the tracking point [m]
         0.1, ("above", 0, 10), "must be finite and in (0, 10] m")
     v_min_ratio: float = checked(  # unicycle: v >= v_min_ratio * v_max (0: no reversing)
         -0.5, ("closed", -1, 1), "must be finite and in [-1, 1]")
@@ -143,12 +145,14 @@ class DynamicsConf:
         10.0, ("above", 0, 1e3), "must be finite and in (0, 1000] rad/m")
     heading_error: float = checked(  # unicycle: the heading sensor's error bound [rad]
         0.05, ("closed", 0, 1), "must be finite and in [0, 1] rad")
-    alpha1: float = checked(  # double integrator: psi_1 = h' + alpha1 h [1/s]
+    braking: float = checked(  # double integrator: a_b of the braking barrier [m/s^2]
+        0.6, ("cross", "dynamics.accel_ratio", "supervisor.v_maxs"), "")
+    alpha1: float = checked(  # double integrator: hocbf's psi_1 = h' + alpha1 h [1/s]
         2.0, ("closed", TINY, 1e3), f"must be finite and in [{TINY:g}, 1000] 1/s")
     accel_ratio: float = checked(  # double integrator: |a_i| <= accel_ratio * v_max [1/s]
         2.0, ("above", 0, 1e3), "must be finite and in (0, 1000] 1/s")
-    velocity_bound: float = checked(  # double integrator: |v_i| covered by the constants [m/s]
-        1.0, ("cross", "supervisor.v_maxs"), "")
+    table_speed: float = checked(  # double integrator: the last speed bin's |v| [m/s]
+        1.6, ("above", 0, 1e3), "must be finite and in (0, 1000] m/s")
     velocity_error: float = checked(  # double integrator: the velocity sensor's bound [m/s]
         0.05, ("closed", 0, 10), "must be finite and in [0, 10] m/s")
     velocity_gain: float = checked(  # double integrator: a_nom = gain * (v_des - v) [1/s]

@@ -232,8 +232,9 @@ def _step_problems(cfg: Config, p: list[str]) -> None:
 
 def _dynamics_problems(cfg: Config, p: list[str]) -> None:
     """A dynamics parameter set away from its default that the chosen dynamics does not take
-    (a typo'd or leftover override), and the double integrator's velocity box, which must hold
-    every level's speed cap."""
+    (a typo'd or leftover override), a barrier the dynamics does not have, and the double
+    integrator's braking deceleration, which every level's acceleration box must hold with
+    room to spare."""
     d = cfg.dynamics
     if not _passes(cfg, "dynamics.name"):
         return
@@ -245,13 +246,21 @@ def _dynamics_problems(cfg: Config, p: list[str]) -> None:
         _check(p, value == f.default, f"dynamics.{f.name}", value,
                f"is a parameter of {', '.join(n for n in DYNAMICS if f.name in parameters(n))}"
                f", not of dynamics.name = {d.name!r}")
-    if "velocity_bound" in takes:
-        vb, s = d.velocity_bound, cfg.supervisor
-        speeds = level_speeds(s) if _numbers(s.v_maxs) and _real(s.speed_scale) else []
-        _check(p, lambda: _num(vb, 0, 1e3, lo_open=True) and all(v <= vb for v in speeds),
-               "dynamics.velocity_bound", vb,
-               f"must be finite, in (0, 1000] m/s and >= every level's speed cap "
-               f"{speeds!r} (the nominal speeds must lie in the box the constants cover)")
+    if "barrier" in takes:
+        names = DYNAMICS[d.name].BARRIERS
+        _check(p, d.barrier is None or d.barrier in names, "dynamics.barrier", d.barrier,
+               f"must be null (the default, {names[0]!r}) or one of {list(names)} for "
+               f"dynamics.name = {d.name!r}")
+    if "braking" in takes:
+        ab, s = d.braking, cfg.supervisor
+        box = []
+        if _numbers(s.v_maxs) and _real(s.speed_scale) and _passes(cfg, "dynamics.accel_ratio"):
+            box = [d.accel_ratio * v for v in level_speeds(s)]
+        _check(p, lambda: _num(ab, 0, 1e3, lo_open=True) and all(ab < a for a in box),
+               "dynamics.braking", ab,
+               f"must be finite, in (0, 1000] m/s^2 and below every level's acceleration "
+               f"bound dynamics.accel_ratio * v_max = {[round(a, 6) for a in box]!r} (the "
+               "barrier brakes at it, and the margin needs the rest)")
 
 
 def cross_problems(cfg: Config) -> list[str]:
@@ -298,11 +307,12 @@ def world_problems(cfg: Config, world: World) -> list[str]:
                f"is {gap.min():.3g} m clear of an obstacle's barrier radius, less than the "
                f"barrier point's offset {offset!r} m of dynamics.name = {cfg.dynamics.name!r}")
     nx, ny = grid_shape(world, w.cell)
-    size = nx * ny * world.n_obstacles * 3 * dyn.error_blocks * w.n_pairs
+    bins = len(dyn.speed_bins)
+    size = nx * ny * bins * world.n_obstacles * 3 * dyn.error_blocks * w.n_pairs
     _check(p, size <= 2**28, "world.cell", w.cell,
-           f"the Lipschitz tables would hold {size:.3g} values ({nx} x {ny} cells x "
-           f"{world.n_obstacles} obstacles x {3 * dyn.error_blocks} x world.n_pairs = "
-           f"{w.n_pairs}), more than "
+           f"the Lipschitz tables would hold {size:.3g} values ({nx} x {ny} cells x {bins} "
+           f"speed bin(s) x {world.n_obstacles} obstacles x {3 * dyn.error_blocks} x "
+           f"world.n_pairs = {w.n_pairs}), more than "
            "2^28: use a larger world.cell or fewer world.n_pairs")
     half = half_width(cfg)
     win = window_size(w.cell, half)

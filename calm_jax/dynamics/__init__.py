@@ -36,7 +36,10 @@ def make_dynamics(conf) -> Dynamics:
     :class:`calm_jax.config.schema.DynamicsConf` or a bare name."""
     if isinstance(conf, str):
         return DYNAMICS[conf]()
-    return DYNAMICS[conf.name](**{k: float(getattr(conf, k)) for k in parameters(conf.name)})
+    cls = DYNAMICS[conf.name]
+    kinds = {f.name: f.type for f in dataclasses.fields(cls)}
+    return cls(**{k: getattr(conf, k) if kinds[k] in (str, "str") else float(getattr(conf, k))
+                  for k in parameters(conf.name) if getattr(conf, k) is not None})
 
 
 __all__ = ["DYNAMICS", "SINGLE_INTEGRATOR", "DoubleIntegrator", "Dynamics", "SingleIntegrator",

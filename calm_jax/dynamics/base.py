@@ -1,6 +1,7 @@
 """The dynamics protocol: a control-affine system x' = f(x) + g(x) u (eq. 1) with a planar
-position (what perception and the route see) and a barrier point (what the barriers and the
-nominal controller act on), and the CBF it enforces with the closed-form filter."""
+position (what perception, collisions and the route see), a tracking point (what the nominal
+controller steers), a barrier point (what the barriers act on), and the CBF it enforces with
+the closed-form filter."""
 
 from __future__ import annotations
 
@@ -29,6 +30,10 @@ class Dynamics(Protocol):
     barrier_offset: float
     """Largest distance between :meth:`barrier_point` and :meth:`position` [m]: barrier radii
     are inflated by it, so the body (a disc at the position) is clear when the point is."""
+    speed_bins: tuple
+    """The nested speed radii s_1 < ... < s_S [m/s] the Lipschitz tables are binned over: bin i
+    covers every state with speed |v| <= s_i (:meth:`speed_bound` picks the bin). ``(inf,)``
+    for a robot whose constants do not depend on a speed."""
 
     def drift(self, x: jax.Array) -> jax.Array:
         """f(x) of eq. (1); (n,) -> (n,)."""
@@ -42,8 +47,12 @@ class Dynamics(Protocol):
     def with_position(self, x: jax.Array, p: jax.Array) -> jax.Array:
         """The state x with its position replaced by p; -> (n,)."""
 
+    def tracking_point(self, x: jax.Array) -> jax.Array:
+        """The point the nominal controller steers along the route and that reaches the goal
+        (the unicycle's look-ahead point; the position otherwise); -> (2,)."""
+
     def barrier_point(self, x: jax.Array) -> jax.Array:
-        """The point the barriers and the nominal controller act on; -> (2,)."""
+        """The point the barriers act on; -> (2,)."""
 
     def cbf(self, h: Callable) -> Callable:
         """The relative-degree-1 CBF B(x) the filter enforces, from a barrier h(q) of the
@@ -56,11 +65,13 @@ class Dynamics(Protocol):
         """The filter's input box at the speed cap v_max: (2, m) rows (lower, upper), or a
         scalar half-width for the symmetric box (:func:`calm_jax.model.filter.qp.safety_filter`)."""
 
-    def position_rate(self, v_max):
-        """Bound on |p_i'| per axis at the speed cap v_max (the envelope window's reach)."""
+    def reach(self, v_max, speed, dt):
+        """Bound on how far the position moves per axis in two steps of dt at the speed cap
+        v_max, from a state of speed at most ``speed`` (:meth:`speed_bound`; the envelope
+        window's reach, eq. 12)."""
 
     def track(self, x: jax.Array, v_des: jax.Array) -> jax.Array:
-        """The input that moves the barrier point with planar velocity v_des (the nominal
+        """The input that moves the tracking point with planar velocity v_des (the nominal
         controller's command); (n,), (2,) -> (m,)."""
 
     def integrate(self, x: jax.Array, u: jax.Array, dt) -> jax.Array:
@@ -73,16 +84,17 @@ class Dynamics(Protocol):
         """The state estimate: position p_hat, other coordinates from their own sensor (errors
         within its bound); -> (n,)."""
 
-    def table_states(self, p1, p2, w, spread) -> list:
+    def speed_bound(self, x_hat: jax.Array, bounds: tuple) -> jax.Array:
+        """Bound on the true state's speed given the estimate x_hat and the blocks' error
+        bounds (|v_hat| + eps_v; 0 for a robot without a speed); -> ()."""
+
+    def table_states(self, p1, p2, w, spread, speed) -> list:
         """One pair of states per error block for the Lipschitz slopes, differing only in that
-        block: the positions p1, p2 (2,); the other coordinates drawn over the covered box
-        from uniforms w[0] (n - 2,), the second pair's within ``spread`` from w[1];
-        -> J pairs ((n,), (n,))."""
+        block: the positions p1, p2 (2,); the other coordinates drawn over the states of speed
+        at most ``speed`` (a bin of :attr:`speed_bins`) from uniforms w[0] (n - 2,), the
+        second pair's within ``spread`` from w[1]; -> J pairs ((n,), (n,))."""
 
-    def lipschitz_sup(self, rho: jax.Array) -> jax.Array:
+    def lipschitz_sup(self, rho: jax.Array, speed) -> jax.Array:
         """Upper bounds of ||D_j L_f B||, ||D_j L_g B||, ||D_j B|| per block j (block-major)
-        over the covered states whose barrier point is at least rho from the obstacle's
-        centre; -> (3 J,)."""
-
-    def in_box(self, x: jax.Array) -> jax.Array:
-        """The state lies in the box the Lipschitz constants cover; -> () bool."""
+        over the states of speed at most ``speed`` whose barrier point is at least rho from
+        the obstacle's centre; -> (3 J,)."""

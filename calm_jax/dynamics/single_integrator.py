@@ -4,6 +4,7 @@ integrated with one Euler step per control period."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax.numpy as jnp
 
@@ -17,6 +18,7 @@ class SingleIntegrator:
     input_dim: int = 2
     error_blocks: int = 1
     barrier_offset: float = 0.0
+    speed_bins = (math.inf,)  # no speed: one bin
 
     def drift(self, x):
         return jnp.zeros_like(x)
@@ -30,6 +32,9 @@ class SingleIntegrator:
     def with_position(self, x, p):
         return p
 
+    def tracking_point(self, x):
+        return x
+
     def barrier_point(self, x):
         return x
 
@@ -42,8 +47,8 @@ class SingleIntegrator:
     def input_box(self, v_max):
         return v_max  # a scalar half-width: the symmetric box [-v_max, v_max]^2
 
-    def position_rate(self, v_max):
-        return v_max
+    def reach(self, v_max, speed, dt):
+        return 2 * dt * v_max
 
     def track(self, x, v_des):
         return v_des
@@ -57,12 +62,12 @@ class SingleIntegrator:
     def estimate(self, key, x, p_hat):
         return p_hat
 
-    def table_states(self, p1, p2, w, spread):
+    def speed_bound(self, x_hat, bounds):
+        return jnp.zeros((), x_hat.dtype)
+
+    def table_states(self, p1, p2, w, spread, speed):
         return [(p1, p2)]
 
-    def lipschitz_sup(self, rho):
+    def lipschitz_sup(self, rho, speed):
         """Exact for a circular barrier: L_f h = 0, ||D L_g h|| = 1 / rho, ||D h|| = 1."""
         return jnp.stack([jnp.zeros_like(rho), 1.0 / rho, jnp.ones_like(rho)])
-
-    def in_box(self, x):
-        return jnp.ones((), bool)

@@ -1,16 +1,20 @@
-"""A unicycle whose barriers act on a look-ahead point (relative degree 1 in both inputs).
+"""A unicycle: the nominal controller steers a look-ahead point, the barrier guards the body.
 
 State x = (p_x, p_y, theta), the axle position and heading. Inputs u = (v, w): the forward
 speed v [m/s] and the turn input w = l omega [m/s], the turn rate omega scaled by the look-ahead
 distance l, so that the look-ahead point q = p + l e(theta) moves with q' = R(theta) u
-(e = (cos, sin), R the rotation by theta). Hence:
+(e = (cos, sin), R the rotation by theta; the tracking point of :meth:`Unicycle.track`).
 
-* the filter's cost ||u - u_nom||^2 is the change of q's velocity, and ||u|| = ||q'||;
-* L_g B = R(theta)^T n (n the unit normal of the obstacle at q) has norm 1, as for the single
-  integrator, and L_f B = 0.
+Two barriers (``barrier``), both relative degree 1 with L_f B = 0:
 
-Barrier radius: B(x) = ||q - c|| - (r + d_robot / 2 + l). Since ||p - q|| = l, B >= 0 gives
-||p - c|| >= ||q - c|| - l >= r + d_robot / 2: the body disc is clear of the obstacle.
+* ``body`` (default): B(x) = h(p), the body position's own circle barrier. L_g B = (n . e, 0)
+  (n the obstacle's unit normal at p): the filter changes only the forward speed, and u = 0
+  always satisfies B' >= -gamma B, so B is a valid CBF. The heading error enters the margin
+  only through b (|D_theta L_g B| <= 1), not a (D_theta B = 0): the body barrier costs the
+  margin what the single integrator's does.
+* ``lookahead``: B(x) = ||q - c|| - (r + d_robot / 2 + l), the barrier of q, whose radius is
+  inflated by l: since ||p - q|| = l, B >= 0 gives ||p - c|| >= r + d_robot / 2. L_g B =
+  R(theta)^T n has norm 1 (the filter steers too), at the price of l of clearance.
 
 Input box at the speed cap v_max: v in [v_min_ratio v_max, v_max], |omega| <= turn_ratio v_max
 (|w| <= l turn_ratio v_max): the supervisor's levels scale both bounds. The heading sensor's
@@ -33,16 +37,19 @@ class Unicycle:
     """See the module doc and :class:`calm_jax.dynamics.Dynamics`."""
 
     lookahead: float = 0.1
+    barrier: str = "body"
     v_min_ratio: float = -0.5
     turn_ratio: float = 10.0
     heading_error: float = 0.05
     state_dim: int = 3
     input_dim: int = 2
     error_blocks: int = 2
+    speed_bins = (math.inf,)  # no speed: one bin
+    BARRIERS = ("body", "lookahead")
 
     @property
     def barrier_offset(self) -> float:
-        return self.lookahead
+        return self.lookahead if self.barrier == "lookahead" else 0.0
 
     def drift(self, x):
         return jnp.zeros_like(x)
@@ -59,8 +66,11 @@ class Unicycle:
     def with_position(self, x, p):
         return jnp.concatenate([p, x[2:]])
 
-    def barrier_point(self, x):
+    def tracking_point(self, x):
         return x[:2] + self.lookahead * jnp.stack([jnp.cos(x[2]), jnp.sin(x[2])])
+
+    def barrier_point(self, x):
+        return self.tracking_point(x) if self.barrier == "lookahead" else x[:2]
 
     def cbf(self, h):
         return lambda x: h(self.barrier_point(x))
@@ -72,8 +82,8 @@ class Unicycle:
         w = self.lookahead * self.turn_ratio * v_max
         return jnp.stack([jnp.stack([self.v_min_ratio * v_max, -w]), jnp.stack([v_max, w])])
 
-    def position_rate(self, v_max):
-        return max(1.0, abs(self.v_min_ratio)) * v_max
+    def reach(self, v_max, speed, dt):
+        return 2 * dt * max(1.0, abs(self.v_min_ratio)) * v_max
 
     def track(self, x, v_des):
         c, s = jnp.cos(x[2]), jnp.sin(x[2])
@@ -96,20 +106,24 @@ class Unicycle:
         e = bounded_noise(key, self.heading_error, 1, x.dtype)
         return jnp.concatenate([p_hat, x[2:] + e])
 
-    def table_states(self, p1, p2, w, spread):
+    def speed_bound(self, x_hat, bounds):
+        return jnp.zeros((), x_hat.dtype)
+
+    def table_states(self, p1, p2, w, spread, speed):
         th1 = 2.0 * math.pi * w[0, :1] - math.pi
         th2 = th1 + spread * (2.0 * w[1, :1] - 1.0)
         x1 = jnp.concatenate([p1, th1])
         return [(x1, jnp.concatenate([p2, th1])), (x1, jnp.concatenate([p1, th2]))]
 
-    def lipschitz_sup(self, rho):
-        """Position: ||D_p B|| = |n| = 1, ||D_p L_g B|| = ||R^T P / rho|| <= 1 / rho; heading:
-        |D_theta B| = |l n . e_perp| <= l, ||D_theta L_g B|| <= 1 + l / rho (the rotation of
-        R^T plus the normal's turn); L_f B = 0."""
+    def lipschitz_sup(self, rho, speed):
+        """L_f B = 0 for both barriers, and ||D_p B|| = |n| = 1. Body: ||D_p L_g B|| =
+        |e^T P| / rho <= 1 / rho (P = I - n n^T), |D_theta L_g B| = |n . e_perp| <= 1,
+        D_theta B = 0. Look-ahead (rho of q): ||D_p L_g B|| = ||R^T P / rho|| <= 1 / rho,
+        ||D_theta L_g B|| <= 1 + l / rho (the rotation of R^T plus the normal's turn),
+        |D_theta B| = |l n . e_perp| <= l. The speed plays no part."""
         z, one = jnp.zeros_like(rho), jnp.ones_like(rho)
+        if self.barrier == "body":
+            return jnp.stack([z, 1.0 / rho, one, z, one, z])
         return jnp.stack([z, 1.0 / rho, one, z, 1.0 + self.lookahead / rho,
                           self.lookahead * one])
-
-    def in_box(self, x):
-        return jnp.ones((), bool)
 

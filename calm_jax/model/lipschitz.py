@@ -6,8 +6,9 @@
   workspace (R0, R1), from pairs sampled with vmap.
 * :func:`build_tables`: per-cell sorted slope sets (eq. 10) so that the percentile (eq. 11) can be
   read at ANY beta at run time (beta is data). Cells are over the position; a pair's other
-  coordinates (heading, velocity) are drawn over the box the dynamics covers
-  (:meth:`calm_jax.dynamics.Dynamics.table_states`).
+  coordinates (heading, velocity) are drawn over the states the dynamics covers
+  (:meth:`calm_jax.dynamics.Dynamics.table_states`), per nested speed bin
+  (:attr:`calm_jax.dynamics.Dynamics.speed_bins`; one bin for a robot without a speed).
 * :func:`envelope`: the runtime envelope (eq. 12-13) over the cells meeting the box that covers
   B(x_hat, eps) and the two-step reachable set, as a static-size window with a mask.
 
@@ -37,12 +38,13 @@ from calm_jax.worlds.world import World
 class LipschitzTables:
     """Per-world Lipschitz data.
 
-    global_L (K, 3J): global constants (R0, R1), per error block j (block-major: L_f B, L_g B,
-    B of block 0, then block 1, ...). slopes (nx, ny, N, K, 3J): per-cell slope sets sorted
-    ascending along the N pairs (R2), that axis before the obstacles' so that the two order
-    statistics the envelope reads are two contiguous (K, 3J) blocks per cell (with N last,
-    each of the K * 3J pairs of values would be a cache line of its own; docs/design.md,
-    "Performance choices"). origin (2,), cell (): the grid's lower corner and cell size.
+    global_L (S, K, 3J): global constants (R0, R1) per speed bin, per error block j
+    (block-major: L_f B, L_g B, B of block 0, then block 1, ...). slopes (nx, ny, S, N, K, 3J):
+    per-cell and per-bin slope sets sorted ascending along the N pairs (R2), that axis before
+    the obstacles' so that the two order statistics the envelope reads are two contiguous
+    (K, 3J) blocks per cell (with N last, each of the K * 3J pairs of values would be a cache
+    line of its own; docs/design.md, "Performance choices"). origin (2,), cell (): the grid's
+    lower corner and cell size.
     """
 
     global_L: jax.Array
@@ -90,14 +92,22 @@ def pair_slopes(pairs, center, radius, radius_b, dyn: Dynamics = SINGLE_INTEGRAT
     return jnp.concatenate([slopes(x1, x2) for x1, x2 in pairs])
 
 
-def _analytic_sup(dist_to_point, radius_b, dyn: Dynamics):
-    """Sup of ||Dm|| over covered states whose position is at least ``dist_to_point`` from
-    the centre (their barrier point: that less the offset, and never inside radius_b +
-    offset); -> (3,)."""
+def analytic_sup(dist_to_point, radius_b, dyn: Dynamics, speed):
+    """Sup of ||Dm|| over states of speed at most ``speed`` whose position is at least
+    ``dist_to_point`` from the centre (their barrier point: that less the offset, and never
+    inside radius_b + offset); -> (3 J,)."""
     if dyn.barrier_offset:
         return dyn.lipschitz_sup(jnp.maximum(dist_to_point - dyn.barrier_offset,
-                                             radius_b + dyn.barrier_offset))
-    return dyn.lipschitz_sup(jnp.maximum(dist_to_point, radius_b))
+                                             radius_b + dyn.barrier_offset), speed)
+    return dyn.lipschitz_sup(jnp.maximum(dist_to_point, radius_b), speed)
+
+
+def speed_bin(dyn: Dynamics, speed):
+    """The first speed bin whose disc holds ``speed`` () (:attr:`Dynamics.speed_bins`),
+    clipped to the last, and whether ``speed`` lies beyond the last; -> (() int32, () bool)."""
+    bins = jnp.asarray(dyn.speed_bins, speed.dtype)
+    i = jnp.sum(speed > bins).astype(jnp.int32)
+    return jnp.minimum(i, len(dyn.speed_bins) - 1), i >= len(dyn.speed_bins)
 
 
 def _extra_uniforms(key, shape, dyn: Dynamics):
@@ -131,23 +141,28 @@ def global_constants(key, world: World, n_pairs: int = 20000, *, certified: bool
     """Global constants over the safe workspace (R0, R1); -> (K, 3J).
 
     Pairs: z1 uniform in the workspace, z2 = z1 + a short random step (<= 0.25 m), both
-    projected onto each obstacle's safe set; the constant is the largest slope (vmap over pairs).
+    projected onto each obstacle's safe set; the constant is the largest slope (vmap over pairs),
+    per speed bin (the same draws, scaled to each bin); -> (S, K, 3J).
     """
     k1, k2 = jax.random.split(key)
     z1 = jax.random.uniform(k1, (n_pairs, 2), minval=world.lo, maxval=world.hi)
     z2 = z1 + jax.random.uniform(k2, (n_pairs, 2), minval=-0.25, maxval=0.25)
     w = _extra_uniforms(jax.random.fold_in(key, 1), (n_pairs,), dyn).astype(z1.dtype)
-    pairs = jax.vmap(lambda a, b, wi: dyn.table_states(a, b, wi, 0.25))(z1, z2, w)
     radius_b = world.barrier_radii
 
-    def per_obstacle(c, r, rb):
-        s = jax.vmap(lambda pr: pair_slopes(pr, c, r, rb, dyn))(pairs)
-        return jnp.max(s, axis=0)
+    def per_bin(speed):
+        pairs = jax.vmap(lambda a, b, wi: dyn.table_states(a, b, wi, 0.25, speed))(z1, z2, w)
 
-    L = jax.vmap(per_obstacle)(world.centers, world.radii, radius_b)
-    if certified:
-        L = jnp.maximum(L, _analytic_sup(radius_b, radius_b, dyn).T)
-    return jnp.where(world.obstacle_mask[:, None], L, 0.0)
+        def per_obstacle(c, r, rb):
+            s = jax.vmap(lambda pr: pair_slopes(pr, c, r, rb, dyn))(pairs)
+            return jnp.max(s, axis=0)
+
+        L = jax.vmap(per_obstacle)(world.centers, world.radii, radius_b)
+        if certified:
+            L = jnp.maximum(L, analytic_sup(radius_b, radius_b, dyn, speed).T)
+        return jnp.where(world.obstacle_mask[:, None], L, 0.0)
+
+    return jax.vmap(per_bin)(jnp.asarray(dyn.speed_bins, z1.dtype))
 
 
 def grid_shape(world: World, cell: float) -> tuple[int, int]:
@@ -186,23 +201,28 @@ def build_tables_on_grid(key, world: World, cell, *, nx: int, ny: int, n_pairs: 
     u = jax.random.uniform(kp, (nx, ny, n_pairs, 2, 2), dtype=world.lo.dtype)
     pts = corners[:, :, None, None, :] + cell * u  # (nx, ny, N, 2 points, 2)
     w = _extra_uniforms(jax.random.fold_in(kp, 1), (nx, ny, n_pairs), dyn).astype(u.dtype)
-    pairs = jax.vmap(jax.vmap(jax.vmap(
-        lambda q, wi: dyn.table_states(q[0], q[1], wi, cell))))(pts, w)
     radius_b = world.barrier_radii
 
-    def cell_obstacle(p, corner, c, r, rb):
-        s = _sort_rows(jax.vmap(lambda pr: pair_slopes(pr, c, r, rb, dyn), out_axes=1)(p))
-        if certified:
-            nearest = jnp.clip(c, corner, corner + cell)
-            sup = _analytic_sup(safe_norm(c - nearest), rb, dyn)
-            s = s.at[:, -1].set(jnp.maximum(s[:, -1], sup))
-        return s
+    def per_bin(speed):
+        pairs = jax.vmap(jax.vmap(jax.vmap(
+            lambda q, wi: dyn.table_states(q[0], q[1], wi, cell, speed))))(pts, w)
 
-    per_cell = jax.vmap(jax.vmap(cell_obstacle, (None, None, 0, 0, 0)), (0, 0, None, None, None))
-    per_grid = jax.vmap(per_cell, (0, 0, None, None, None))
-    slopes = per_grid(pairs, corners, world.centers, world.radii, radius_b)
-    slopes = jnp.where(world.obstacle_mask[None, None, :, None, None], slopes, 0.0)
-    slopes = jnp.moveaxis(slopes, -1, 2)  # (nx, ny, K, 3J, N) -> (nx, ny, N, K, 3J)
+        def cell_obstacle(p, corner, c, r, rb):
+            s = _sort_rows(jax.vmap(lambda pr: pair_slopes(pr, c, r, rb, dyn), out_axes=1)(p))
+            if certified:
+                nearest = jnp.clip(c, corner, corner + cell)
+                sup = analytic_sup(safe_norm(c - nearest), rb, dyn, speed)
+                s = s.at[:, -1].set(jnp.maximum(s[:, -1], sup))
+            return s
+
+        per_cell = jax.vmap(jax.vmap(cell_obstacle, (None, None, 0, 0, 0)),
+                            (0, 0, None, None, None))
+        per_grid = jax.vmap(per_cell, (0, 0, None, None, None))
+        sl = per_grid(pairs, corners, world.centers, world.radii, radius_b)
+        sl = jnp.where(world.obstacle_mask[None, None, :, None, None], sl, 0.0)
+        return jnp.moveaxis(sl, -1, 2)  # (nx, ny, K, 3J, N) -> (nx, ny, N, K, 3J)
+
+    slopes = jax.vmap(per_bin, out_axes=2)(jnp.asarray(dyn.speed_bins, u.dtype))
     return LipschitzTables(
         global_L=global_constants(kg, world, n_global_pairs, certified=certified, dyn=dyn),
         slopes=slopes, origin=world.lo, cell=cell,
@@ -228,16 +248,18 @@ def active_window(origin, cell, n_cells, x_hat, half_width, window: int):
     return start, meets[0][:, None] & meets[1][None, :], covered
 
 
-def envelope(tables: LipschitzTables, world_index, x_hat, half_width, beta, window: int):
+def envelope(tables: LipschitzTables, world_index, x_hat, half_width, beta, window: int,
+             bin_index=0):
     """Runtime envelope L~_m(beta, t) (eq. 13) per obstacle; -> ((K, 3J), covered ()).
 
-    ``tables`` are stacked over worlds (leading axis); ``world_index`` () picks one by a
-    dynamic slice, so a batch over worlds never copies a table. The beta-percentile of each
+    ``tables`` are stacked over worlds (leading axis); ``world_index`` () and the speed bin
+    ``bin_index`` () pick one world's bin by a dynamic slice, so a batch over worlds never
+    copies a table. The beta-percentile of each
     active cell's slope set is read by linear interpolation between order statistics (numpy's
     'linear' method), so it is exact for any beta in (0, 100] and
     monotone in beta (eq. 15); the envelope is its max over active cells.
     """
-    n_pairs = tables.slopes.shape[3]
+    n_pairs = tables.slopes.shape[4]
     start, mask, covered = active_window(
         tables.origin[world_index], tables.cell[world_index], tables.slopes.shape[1:3],
         x_hat, half_width, window)
@@ -246,8 +268,9 @@ def envelope(tables: LipschitzTables, world_index, x_hat, half_width, beta, wind
     frac = pos - i0
     zero = jnp.zeros((), jnp.int32)
     sl = jax.lax.dynamic_slice(
-        tables.slopes, (jnp.asarray(world_index, jnp.int32), start[0], start[1], i0, zero, zero),
-        (1, window, window, min(2, n_pairs)) + tables.slopes.shape[4:])[0]
+        tables.slopes, (jnp.asarray(world_index, jnp.int32), start[0], start[1],
+                        jnp.asarray(bin_index, jnp.int32), i0, zero, zero),
+        (1, window, window, 1, min(2, n_pairs)) + tables.slopes.shape[5:])[0, :, :, 0]
     pct = sl[:, :, 0] + frac * (sl[:, :, -1] - sl[:, :, 0])  # (W, W, K, 3J)
     env = jnp.max(jnp.where(mask[:, :, None, None], pct, 0.0), axis=(0, 1))
     return env, covered

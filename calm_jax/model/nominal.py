@@ -1,4 +1,4 @@
-"""The nominal controller: steer the robot's barrier point at a carrot a fixed lookahead ahead on
+"""The nominal controller: steer the robot's tracking point at a carrot a fixed lookahead ahead on
 the route, at the current speed cap, through the dynamics' :meth:`track`."""
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ LOOKAHEAD = 1.0
 
 def nominal_control(x_hat, route, v_max, gain, dyn: Dynamics):
     """u_nom = track(gain * (carrot - q_hat)), the planar velocity's norm capped at v_max, for
-    the estimated state x_hat (n,) and its barrier point q_hat (the unicycle's look-ahead
+    the estimated state x_hat (n,) and its tracking point q_hat (the unicycle's look-ahead
     point; the position otherwise); -> (m,)."""
-    p_hat = dyn.barrier_point(x_hat)
+    p_hat = dyn.tracking_point(x_hat)
     carrot = route_point(route_progress(p_hat, route) + LOOKAHEAD, route)
     v = gain * (carrot - p_hat)
     return dyn.track(x_hat, v * jnp.minimum(1.0, v_max / smooth_norm2(v[0], v[1])))

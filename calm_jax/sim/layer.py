@@ -21,6 +21,7 @@ Everything is pure JAX on one run (no batch axis): ``jax.vmap`` it over runs, ``
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -32,7 +33,7 @@ from calm_jax.model import supervisor as sup
 from calm_jax.model.barrier import barrier_terms
 from calm_jax.model.certificate import failed_bits
 from calm_jax.model.filter.qp import safety_filter
-from calm_jax.model.lipschitz import LipschitzTables, envelope
+from calm_jax.model.lipschitz import LipschitzTables, analytic_sup, envelope, speed_bin
 from calm_jax.model.margin import (
     constraint_rows,
     margin_coefficients,
@@ -80,10 +81,9 @@ class LayerInfo:
     h_hat () the robust clearance ``min_k h_k - a_k / gamma`` [m]; margin () the MR-CBF margin
     ``a + b ||u||`` of the binding row; binding () int32 the binding row (the obstacle with
     the smallest estimated barrier); env (K, 3J) the Lipschitz constants used; covered () bool:
-    the active window covered the box (always for R0 / R1) and the estimate lies in the box
-    the constants cover; rows_finite () bool; certificate () int32: the step's failed
-    preconditions (:mod:`calm_jax.model.certificate` bits; ``p1`` needs the true state and is
-    left to the caller: it is reported as held here).
+    the active window covered the box (always for R0 / R1); rows_finite () bool;
+    certificate () int32: the step's failed preconditions (:mod:`calm_jax.model.certificate`
+    bits; ``p1`` needs the true state and is left to the caller: it is reported as held here).
     """
 
     feasible: jax.Array
@@ -146,10 +146,15 @@ class SafetyLayer:
             jnp.where(run.variant == R0, perc.eps_max, e_hat)))
         eps = bounds[0]  # the position's
         with jax.named_scope("envelope"):
+            speed = dyn.speed_bound(x_hat, bounds)
+            bin_index, beyond = speed_bin(dyn, speed)
             env, covered = envelope(tables, run.world_index, p_hat,
-                                    eps + 2 * st.dt * dyn.position_rate(lim.v_max), lim.beta,
-                                    st.window)
-            L = jnp.where(is_r2, env, tables.global_L[run.world_index])
+                                    eps + dyn.reach(lim.v_max, speed, st.dt), lim.beta,
+                                    st.window, bin_index)
+            L = jnp.where(is_r2, env, tables.global_L[run.world_index, bin_index])
+            if math.isfinite(dyn.speed_bins[-1]):  # above the last bin: the certified bound
+                rb = world.barrier_radii
+                L = jnp.where(beyond, analytic_sup(rb, rb, dyn, speed).T, L)
         with jax.named_scope("barrier"):
             h, lfh, lgh = barrier_terms(x_hat, world, dyn)
             a, b = margin_coefficients(L, bounds, run.gamma)
@@ -162,7 +167,7 @@ class SafetyLayer:
             margin = value_at_min(h, safety_margin(a, b, res.u))
             rows_finite = (jnp.all(jnp.isfinite(G)) & jnp.all(jnp.isfinite(c))
                            & jnp.all(jnp.isfinite(b)))
-        covered = (covered | ~is_r2) & dyn.in_box(x_hat)
+        covered = covered | ~is_r2
         return res.u, LayerInfo(
             feasible=res.feasible, active=res.active, u_nom=u_nom, eps=eps,
             sigma_star=e_hat / perc.confidence, level=lim.level, beta=lim.beta, v_max=lim.v_max,

@@ -96,7 +96,7 @@ def update(r: RunStats, tr: Transition, world: World, st: Static) -> RunStats:
         alive,
         _int(tr.reached) * status.REACHED | _int(tr.deadlocked & ~tr.reached) * status.DEADLOCK
         | _int(h_true < 0) * status.COLLIDED | _int(~ctl.info.feasible) * status.INFEASIBLE
-        | _int(~tr.finite) * status.NONFINITE | _int(~ctl.covered) * status.UNCOVERED
+        | _int(~tr.finite) * status.NONFINITE | _int(~ctl.info.covered) * status.UNCOVERED
         | _int(ctl.info.beta < 100.0) * status.PERCENTILE, 0)
     x = tr.before.x
     dist = safe_norm(dyn.position(x) - dyn.position(ctl.x_hat))  # (other sensors: bounded

@@ -39,15 +39,13 @@ class SimState:
 @tree.pytree_dataclass
 class Control:
     """What the controller did at one step at the true state x: x_hat (n,) the estimate;
-    sigma_true () the noise level at x; u (m,) the filtered input; covered () bool the layer's
-    ``info.covered`` and x in the box the constants cover; info the safety layer's
+    sigma_true () the noise level at x; u (m,) the filtered input; info the safety layer's
     :class:`~calm_jax.sim.layer.LayerInfo` (nominal input, eps, beta, v_max, level, margin,
     feasibility, the Lipschitz constants used, ...)."""
 
     x_hat: jax.Array
     sigma_true: jax.Array
     u: jax.Array
-    covered: jax.Array
     info: LayerInfo
 
 
@@ -98,8 +96,7 @@ def filtered(x, x_hat, sigma_true, u_nom, state: sup.SupervisorState, world: Wor
              tables: LipschitzTables, p: RunParams, st: Static) -> Control:
     """Nominal input u_nom (m,) through the safety layer at estimate x_hat of true state x."""
     u, info = SafetyLayer(st).filter(state, x_hat, u_nom, LayerParams(world, tables, p))
-    return Control(x_hat=x_hat, sigma_true=sigma_true, u=u,
-                   covered=info.covered & st.dynamics.in_box(x), info=info)
+    return Control(x_hat=x_hat, sigma_true=sigma_true, u=u, info=info)
 
 
 def advance(s: SimState, ctl: Control, world: World, p: RunParams, st: Static
@@ -128,7 +125,7 @@ def advance(s: SimState, ctl: Control, world: World, p: RunParams, st: Static
         improved = s_true > s.s_best + st.deadlock_progress
         s_best = jnp.where(alive & improved, s_true, s.s_best)
         t_best = jnp.where(alive & improved, t + 1, s.t_best)
-        reached = safe_norm(dyn.barrier_point(x_new) - world.goal) < st.goal_tolerance
+        reached = safe_norm(dyn.tracking_point(x_new) - world.goal) < st.goal_tolerance
         deadlocked = (t + 1 - t_best) > st.deadlock_steps
     new = SimState(t=t + 1, x=x_new, sup=new_sup, done=s.done | reached | deadlocked | ~finite,
                    s_best=s_best, t_best=t_best)
