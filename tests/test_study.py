@@ -1,8 +1,11 @@
 """Seed studies: a tiny study writes its table, summary and figure, compiles once for all its
 chunks, and its per-run metrics equal those of the same runs through engine.run_configs.
 
-Cost (2 cores, otherwise idle): about 17 s: the tiny study ~11 s (its one rollout compile, which
-the run_configs comparison reuses), the rest ~2 s each or less.
+Its shards resume a killed study and merge from submitit to the same runs.csv.
+
+Cost (2 cores, otherwise idle): about 29 s: the tiny study ~15 s (its one rollout compile, which
+the run_configs comparison, the resume and the submitit merge reuse), the rest ~3 s each or
+less; the 4-process submitit check is marked slow (about 50 s).
 """
 
 import csv
@@ -10,6 +13,9 @@ import dataclasses
 import json
 import math
 import re
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -171,6 +177,76 @@ def test_console_line_quotes_figures_as_a_reader_would(tmp_path, capsys):
     assert "Clopper-Pearson" in err and "bootstrap over worlds" in err
 
 
+class _Killed(Exception):
+    pass
+
+
+def _kill_after_first_shard(msg):
+    if msg.startswith("study: runs"):
+        raise _Killed(msg)
+
+
+def test_a_killed_study_resumes_to_a_byte_identical_runs_csv(tiny, tmp_path):
+    """Killed after its first shard, the same study rerun loads that shard and computes the
+    other: runs.csv is byte-identical to the uninterrupted study's. A changed setting or a
+    changed code recomputes (the tiny study's program: no new compile)."""
+    from calm_jax.run import shards
+
+    with pytest.raises(_Killed):
+        study.run_study(BASE, SC, out=tmp_path, progress=_kill_after_first_shard)
+    assert sorted(p.name for p in (tmp_path / shards.SHARD_DIR).iterdir()) == [
+        "shard-00000.json"]
+    said = []
+    res = study.run_study(BASE, SC, out=tmp_path, progress=said.append)
+    assert any("1 of 2 shard(s) done by an earlier run" in m for m in said), said
+    paths = study.write_study(res, tmp_path / "resumed", figure=False)
+    assert paths["csv"].read_bytes() == tiny[1]["csv"].read_bytes()
+
+    said.clear()
+    other = schema.replace(BASE, **{"robot.gain": 2.5})
+    study.run_study(other, SC, out=tmp_path, progress=said.append)
+    assert not any("earlier run" in m for m in said)  # (and its shards replace the others)
+    assert study._store(study._plan(BASE, SC), tmp_path).load(0) is None
+    store = study._store(study._plan(other, SC), tmp_path)
+    assert store.load(0) is not None
+    other_code = dict(shards.code_identity(), sources_sha256="0" * 64)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(shards, "code_identity", lambda: other_code)
+        assert store.load(0) is None
+
+
+def test_shards_sent_to_submitit_merge_to_the_same_runs_csv(tiny, tmp_path, monkeypatch):
+    """study.launcher=submitit_local runs each missing shard as a job of one array and merges
+    them in order: runs.csv as one process writes it. (submitit's in-process debug cluster
+    stands in for the local processes here; the real 4-process run is
+    test_four_submitit_workers_match_one_process, marked slow.)"""
+    from calm_jax.run import shards
+
+    monkeypatch.setitem(shards.CLUSTERS, "submitit_local", "debug")
+    sc = dataclasses.replace(SC, launcher="submitit_local", workers=4, out=str(tmp_path))
+    said = []
+    res = study.run_study(BASE, sc, out=tmp_path, progress=said.append)
+    assert any("2 shard(s) sent to submitit" in m for m in said), said
+    paths = study.write_study(res, tmp_path / "merged", figure=False)
+    assert paths["csv"].read_bytes() == tiny[1]["csv"].read_bytes()
+
+
+@pytest.mark.slow
+@pytest.mark.subprocess
+def test_four_submitit_workers_match_one_process(tmp_path):
+    """The real thing, as a user runs it: a 4-shard study on 4 submitit_local worker
+    processes writes the runs.csv of one process (about 45 s on 2 cores)."""
+    cli = str(Path(sys.executable).parent / "calm-jax-study")
+    args = ["study.n=48", "study.chunk_worlds=1", "study.figure=false", "sim.horizon=2.0"]
+    for name, extra in (("one", []), ("four", ["study.launcher=submitit_local",
+                                                "study.workers=4"])):
+        subprocess.run([cli, *args, *extra, f"study.out={tmp_path / name}"], check=True,
+                       stdin=subprocess.DEVNULL, capture_output=True)
+    assert len(list((tmp_path / "four" / "shards").iterdir())) == 4
+    assert (tmp_path / "four" / study.CSV_FILE).read_bytes() == \
+        (tmp_path / "one" / study.CSV_FILE).read_bytes()
+
+
 def test_bad_study_config_is_an_error_before_compiling():
     with pytest.raises(schema.ConfigError, match="study.robots"):
         study.run_study(BASE, schema.StudyConf(robots=["r9"]))
@@ -181,4 +257,11 @@ def test_bad_study_config_is_an_error_before_compiling():
         study.run_study(BASE, schema.StudyConf(min_opening=1.5))
     with pytest.raises(schema.ConfigError, match="study.n_obstacles = 6"):
         study.run_study(BASE, schema.StudyConf(n_obstacles=6))
+    with pytest.raises(schema.ConfigError, match=r"study.launcher = 'slurm': must be one of"):
+        study.run_study(BASE, schema.StudyConf(launcher="slurm"))
+    with pytest.raises(schema.ConfigError, match="study.launcher = 'submitit_local': needs an "
+                                                 "output folder"):
+        study.run_study(BASE, schema.StudyConf(launcher="submitit_local"))
+    with pytest.raises(schema.ConfigError, match="study.workers = 0"):
+        study.run_study(BASE, schema.StudyConf(workers=0), out="/tmp")
     assert math.isfinite(study.peak_rss_mib())

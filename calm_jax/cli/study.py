@@ -26,7 +26,7 @@ def study_app(cfg) -> None:
     out = check_output_dir(c.study.out if c.study is not None and c.study.out else
                            HydraConfig.get().runtime.output_dir, "calm-jax-study")
     try:
-        result = run_study(c)
+        result = run_study(c, out=out)
     except schema.ConfigError as e:
         for p in e.problems:
             print(f"calm-jax-study: config error: {p}", file=sys.stderr)

@@ -263,8 +263,11 @@ class StudyConf:
     chunk_worlds: int = 16  # worlds (and their Lipschitz tables) in memory at once
     table_batch: int = 2  # worlds whose tables are built in one vmap (memory of the build)
     n_global_pairs: int = 2000  # pairs of the global constants (certified: only rounding)
-    out: str | None = None  # output folder (default: the Hydra run folder)
+    out: str | None = None  # output folder (default: the Hydra run folder); its shards/ resume
     figure: bool = True  # write study.png
+    launcher: str = "local"  # local | submitit_local | submitit_slurm (calm_jax.run.shards)
+    workers: int = 4  # submitit: shards running at once (Slurm: the array's parallelism)
+    submitit: dict[str, Any] = field(default_factory=dict)  # more submitit parameters
 
 
 @dataclass

@@ -14,6 +14,11 @@ per vmap), run all the chunk's runs as ONE call through :meth:`calm_jax.run.engi
 chunk: ``chunk_worlds * nx * ny * K * 3 * n_pairs`` floats of tables plus the rollout of
 ``chunk_worlds * seeds_per_world * len(robots)`` runs.
 
+Each chunk is a shard (:mod:`calm_jax.run.shards`): with an output folder its rows are kept on
+disk as soon as it is done, so a rerun of the same study resumes where it stopped, and
+``study.launcher=submitit_local|submitit_slurm`` runs the missing shards as a submitit job
+array. The rows are merged in shard order, so ``runs.csv`` is the same however the study ran.
+
 Outputs (atomic): ``runs.csv`` (one row per run), ``summary.json`` (per robot: goal and
 collision rates with exact 95% intervals, means with 95% intervals of every metric; paired
 comparisons of the robots; timing and peak memory) and ``study.png`` (distributions of c_eff,
@@ -27,10 +32,11 @@ from __future__ import annotations
 import csv
 import dataclasses
 import functools
+import importlib.util
 import io
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import jax
@@ -49,6 +55,7 @@ from calm_jax.model.lipschitz import LipschitzTables, build_tables
 from calm_jax.run import report, runtime, stats
 from calm_jax.run.engine import Engine, compile_count
 from calm_jax.run.runtime import peak_rss_mib
+from calm_jax.run.shards import LAUNCHERS, ShardStore, study_key, submit
 from calm_jax.worlds.builders import random_cluttered_world, random_world_problems
 from calm_jax.worlds.world import World, narrowest_opening
 
@@ -114,10 +121,10 @@ def build_tables_batched(table_seeds, worlds: World, cell: float, n_pairs: int, 
     return fn(keys, worlds)
 
 
-def _check_study(sc: schema.StudyConf) -> None:
+def _check_study(sc: schema.StudyConf, out) -> None:
     p = []
     for name, lo in (("n", 1), ("seeds_per_world", 1), ("chunk_worlds", 1), ("table_batch", 1),
-                     ("n_global_pairs", 1), ("n_obstacles", 2)):
+                     ("n_global_pairs", 1), ("n_obstacles", 2), ("workers", 1)):
         v = getattr(sc, name)
         if not isinstance(v, int) or isinstance(v, bool) or v < lo:
             p.append(f"study.{name} = {v!r}: must be an integer >= {lo}")
@@ -128,6 +135,16 @@ def _check_study(sc: schema.StudyConf) -> None:
         p.append(f"study.min_opening = {sc.min_opening!r}: must be a finite number")
     elif not p:  # settings for which no random world exists, whatever its seed
         p += [f"study.{q}" for q in random_world_problems(sc.min_opening, sc.n_obstacles)]
+    if sc.launcher not in LAUNCHERS:
+        p.append(f"study.launcher = {sc.launcher!r}: must be one of {list(LAUNCHERS)}")
+    elif sc.launcher != "local" and importlib.util.find_spec("submitit") is None:
+        p.append(f"study.launcher = {sc.launcher!r}: needs the slurm extra: "
+                 "pip install 'calm-jax[slurm]'")
+    elif sc.launcher != "local" and out is None:
+        p.append(f"study.launcher = {sc.launcher!r}: needs an output folder the shards' jobs "
+                 "can write to (study.out, or calm-jax-study's run folder)")
+    if not isinstance(sc.submitit, Mapping):
+        p.append(f"study.submitit = {sc.submitit!r}: must be a mapping of submitit parameters")
     if p:
         raise schema.ConfigError(p)
 
@@ -165,6 +182,10 @@ class _Plan:
     @property
     def chunk_runs(self) -> int:
         return self.chunk_worlds * self.sc.seeds_per_world * len(self.sc.robots)
+
+    @property
+    def n_shards(self) -> int:
+        return -(-self.n_worlds // self.chunk_worlds)
 
 
 def _plan(cfg: schema.Config, sc: schema.StudyConf) -> _Plan:
@@ -223,47 +244,91 @@ def _row(r: Run, narrow: dict, metrics: dict | None) -> dict:
     return row | {k: metrics[k] for k in keys}
 
 
+def shard_result(engine: Engine, plan: _Plan, i: int) -> dict:
+    """Shard i of a study (its chunk of worlds): -> {"rows": runs.csv's rows, "failed": {world
+    seed: why no world was built}, "timing": its worlds / tables / rollouts seconds}."""
+    ids = list(range(i * plan.chunk_worlds, min((i + 1) * plan.chunk_worlds, plan.n_worlds)))
+    timing = {"worlds_s": 0.0, "tables_s": 0.0, "rollouts_s": 0.0}
+    t0 = time.perf_counter()
+    worlds, narrow, why = _chunk_worlds(plan, ids)
+    timing["worlds_s"] = time.perf_counter() - t0
+    chunk = [r for r in plan.runs if r.world in ids]
+    live = [r for r in chunk if r.world in worlds]
+    metrics = _chunk_metrics(engine, plan, worlds, live, timing) if live else {}
+    return {"rows": [_row(r, narrow, metrics.get(r)) for r in chunk],
+            "failed": {str(k): v for k, v in why.items()}, "timing": timing}
+
+
+def run_shard(cfg: schema.Config, sc: schema.StudyConf, out: str, i: int) -> None:
+    """Compute and store shard i of a study (a submitit job's task, in a fresh process)."""
+    runtime.setup_process()
+    plan = _plan(cfg, sc)
+    _store(plan, out).save(i, shard_result(Engine(), plan, i))
+
+
+def _store(plan: _Plan, out) -> ShardStore:
+    return ShardStore(Path(out), study_key(plan.base, plan.sc))
+
+
 def run_study(cfg: schema.Config, sc: schema.StudyConf | None = None, *,
               progress: Callable[[str], None] | None = None,
-              engine: Engine | None = None) -> dict:
+              engine: Engine | None = None, out: str | Path | None = None) -> dict:
     """Run a seed study; -> {"rows": [per-run dict with COLUMNS], "summary": dict}.
 
     ``cfg`` is the base config (perception, supervisor, sim, robot gains, world cell / n_pairs /
     certified); ``sc`` defaults to ``cfg.study``. Invalid input raises ConfigError before any
-    compilation. Writes nothing (see :func:`write_study`)."""
+    compilation. With ``out``, every shard's rows are stored under ``out/shards`` as it
+    finishes and a shard stored by an earlier run of the same study (and code) is loaded, not
+    recomputed (:mod:`calm_jax.run.shards`); ``runs.csv`` and ``summary.json`` are left to
+    :func:`write_study`."""
     say = progress or runtime.default_progress
     sc = cfg.study if sc is None else sc
     if sc is None:
         raise schema.ConfigError(["study = None: no study configured (use +study=seeds)"])
-    _check_study(sc)
+    _check_study(sc, out)
     engine = engine or Engine()
     t_start = time.perf_counter()
     plan = _plan(cfg, sc)
     say(f"study: {len(plan.runs)} runs = {plan.n_worlds} random worlds x {sc.seeds_per_world} "
         f"seeds x {len(sc.robots)} robots ({', '.join(sc.robots)}), horizon "
         f"{plan.base.sim.horizon} s, {plan.chunk_worlds} worlds ({plan.chunk_runs} runs) per "
-        f"chunk, n_pairs {plan.base.world.n_pairs}")
-    rows: list[dict] = []
-    failed: dict[int, str] = {}  # world seed -> why no world was built
+        f"shard, {plan.n_shards} shard(s), n_pairs {plan.base.world.n_pairs}")
+    store = _store(plan, out) if out is not None else None
+    results = {}
+    if store is not None:
+        results = {i: r for i in range(plan.n_shards) if (r := store.load(i)) is not None}
+        if results:
+            say(f"study: {len(results)} of {plan.n_shards} shard(s) done by an earlier run "
+                f"({Path(out) / 'shards'}); computing the other {plan.n_shards - len(results)}")
+    missing = [i for i in range(plan.n_shards) if i not in results]
     timing = {"worlds_s": 0.0, "tables_s": 0.0, "rollouts_s": 0.0}
-    t_loop = time.perf_counter()
-    for c0 in range(0, plan.n_worlds, plan.chunk_worlds):
-        ids = list(range(c0, min(c0 + plan.chunk_worlds, plan.n_worlds)))
-        t0 = time.perf_counter()
-        worlds, narrow, why = _chunk_worlds(plan, ids)
-        failed |= why
-        timing["worlds_s"] += time.perf_counter() - t0
-        chunk = [r for r in plan.runs if r.world in ids]
-        live = [r for r in chunk if r.world in worlds]
-        metrics = _chunk_metrics(engine, plan, worlds, live, timing) if live else {}
-        rows += [_row(r, narrow, metrics.get(r)) for r in chunk]
-        say(_progress_line(len(rows), len(plan.runs), time.perf_counter() - t_loop, timing))
+    t_loop, done = time.perf_counter(), sum(len(r["rows"]) for r in results.values())
+    if sc.launcher != "local" and missing:
+        submit(missing, functools.partial(run_shard, cfg, sc, str(out)), sc,
+               Path(out) / "submitit", say)
+        for i in missing:
+            results[i] = store.load(i)
+            if results[i] is None:
+                raise RuntimeError(f"study: shard {i} finished on submitit but left no valid "
+                                   f"file at {store.path(i)}")
+    for i in missing if sc.launcher == "local" else ():
+        results[i] = shard_result(engine, plan, i)
+        if store is not None:
+            store.save(i, results[i])
+        done += len(results[i]["rows"])
+        timing = {k: timing[k] + results[i]["timing"][k] for k in timing}
+        say(_progress_line(done, len(plan.runs), time.perf_counter() - t_loop, timing))
+    rows = [row for i in range(plan.n_shards) for row in results[i]["rows"]]
+    failed = {k: v for i in range(plan.n_shards) for k, v in results[i]["failed"].items()}
     wall = time.perf_counter() - t_start
-    timing = {"wall_s": wall} | timing | {
+    timing = {"wall_s": wall} | {k: sum(results[i]["timing"][k] for i in results)
+                                 for k in timing} | {
         "runs_per_s": len(plan.runs) / wall, "peak_rss_mib": peak_rss_mib(),
-        "compiles": compile_count(), "backend": jax.default_backend()}
+        "compiles": compile_count(), "backend": jax.default_backend(),
+        "shards": plan.n_shards, "shards_computed_here": len(missing)
+        if sc.launcher == "local" else 0}
     summary = summarize(rows, sc, plan.base, timing)
-    summary["failed_reasons"] = {str(k): v for k, v in list(failed.items())[:10]}
+    summary["failed_reasons"] = dict(list(failed.items())[:10])
     return {"rows": rows, "summary": summary}
 
 

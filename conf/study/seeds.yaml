@@ -18,3 +18,8 @@ study:
   n_global_pairs: 2000
   out: null
   figure: true
+  # shards (calm_jax/run/shards.py): each chunk of chunk_worlds worlds is kept in out/shards,
+  # so a rerun resumes; submitit_local / submitit_slurm run the missing ones as a job array
+  launcher: local
+  workers: 4
+  submitit: {}   # e.g. {slurm_partition: gpu, timeout_min: 60, gpus_per_node: 1}
