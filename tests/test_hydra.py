@@ -219,6 +219,31 @@ def test_basic_launcher_gives_identical_metrics(run_app, capsys, tmp_path, refer
     assert _metrics(d, 6) == _metrics(reference_sweep[0], 6)  # bit-identical floats
 
 
+def test_mlflow_callback_logs_each_job_and_mlflow_reads_them_back(run_app, capsys, tmp_path):
+    """``hydra/callbacks=mlflow``: a 6-job sweep is 6 MLflow runs in the local store, each with
+    the job's config as params, its metrics.json figures as metrics and the file as an
+    artifact, read back through MLflow's own client (about 13 s: the in-process sweep)."""
+    mlflow = pytest.importorskip("mlflow")  # (the test extra installs it)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    d = tmp_path / "tracked"
+    p = _sweep(run_app, capsys, d, *SWEEP, *FAST, "hydra/callbacks=mlflow",
+               f"hydra.callbacks.mlflow.tracking_uri={uri}",
+               "hydra.callbacks.mlflow.experiment=tracked")
+    assert p.returncode == 0, p.stdout
+    client = mlflow.tracking.MlflowClient(tracking_uri=uri)
+    runs = client.search_runs([client.get_experiment_by_name("tracked").experiment_id])
+    assert len(runs) == 6 and {r.info.status for r in runs} == {"FINISHED"}
+    by_job = {(r.data.params["robot.name"], int(r.data.params["seed"])): r for r in runs}
+    assert set(by_job) == {(rb, s) for rb in ("r0", "r1", "r2") for s in (0, 1)}
+    for i, m in enumerate(_metrics(d, 6)):
+        run = by_job[(m["robot"], m["seed"])]
+        assert run.data.metrics["c_eff"] == pytest.approx(m["c_eff"], rel=1e-6)
+        assert run.data.metrics["reached_goal"] == float(m["reached_goal"])
+        assert run.data.params["sim.horizon"] == "1.0"
+        assert [a.path for a in client.list_artifacts(run.info.run_id)] == ["metrics.json"]
+        assert run.data.tags["hydra.output_dir"] == str(d / str(i))
+
+
 def test_invalid_job_fails_alone(run_app, capsys, tmp_path):
     """sigma_min = 0.5 > sigma_max = 0.1 fails that job only; jobs 0 and 2 are the same job
     (both still precomputed, one compilation); seeds=2 puts seed means in summary.csv.

@@ -104,7 +104,8 @@ def test_the_extras_are_declared():
     assert any(r.startswith("submitit") for r in opt["slurm"])
     assert any(r.startswith("cbfpy") for r in opt["compare"])
     assert any(r.startswith("jax[cuda12]") for r in opt["cuda"])
-    assert "calm-jax[optuna,slurm]" in opt["test"]  # what the tests need
+    assert "calm-jax[optuna,slurm,mlflow]" in opt["test"]  # what the tests need
+    assert any(r.startswith("mlflow-skinny") for r in opt["mlflow"])
     assert {e for needs in extras.NEEDS.values() for e in needs.values()} <= set(extras.EXTRAS)
     assert "hydra-core>=1.3,<1.4" in PYPROJECT["project"]["dependencies"]
 

@@ -265,3 +265,19 @@ def test_bad_study_config_is_an_error_before_compiling():
     with pytest.raises(schema.ConfigError, match="study.workers = 0"):
         study.run_study(BASE, schema.StudyConf(workers=0), out="/tmp")
     assert math.isfinite(study.peak_rss_mib())
+
+
+def test_a_study_summary_becomes_tracker_metrics(tiny):
+    """What hydra/callbacks=mlflow logs for a study (calm_jax.io.tracking): every robot's
+    rates, bounds and means with their intervals, under <robot>.<name>.<figure>."""
+    from calm_jax.io import tracking
+
+    s = tiny[0]["summary"]
+    m = tracking.study_metrics(s)
+    assert m["runs"] == 12.0
+    assert m["r2.collided.upper95"] == s["robots"]["r2"]["collided"]["upper95"]
+    assert m["r0.reached_goal.count"] == s["robots"]["r0"]["reached_goal"]["count"]
+    ce = s["robots"]["r1"]["metrics"]["c_eff"]
+    assert (m["r1.c_eff.mean"], m["r1.c_eff.ci95_lo"], m["r1.c_eff.ci95_hi"]) == (
+        ce["mean"], *ce["ci95"])
+    assert all(isinstance(v, float) and math.isfinite(v) for v in m.values())

@@ -20,6 +20,7 @@ EXTRAS: dict[str, tuple[str, ...]] = {
     "optuna": ("hydra_plugins.hydra_optuna_sweeper", "optuna"),
     "slurm": ("submitit",),
     "compare": ("cbfpy",),
+    "mlflow": ("mlflow", "sqlalchemy", "alembic"),
 }
 """Extra -> the modules it installs that its selections import (``compare``: cbfpy; its
 elastiqp backend is optional there, a missing one is reported as a failed backend)."""
@@ -27,6 +28,7 @@ elastiqp backend is optional there, a missing one is reported as a failed backen
 NEEDS: dict[str, dict[str, str]] = {
     "hydra/sweeper": {"optuna": "optuna"},
     "hydra/launcher": {"batched_submitit_local": "slurm", "batched_submitit_slurm": "slurm"},
+    "hydra/callbacks": {"mlflow": "mlflow"},
 }
 """Hydra group -> {option: the extra it needs}."""
 
