@@ -171,14 +171,14 @@ def test_bad_dynamics_configs_name_the_field(changes, field, needle):
 
 
 def test_speed_bins_nest_and_the_layer_reads_the_first_that_holds_the_speed():
-    """The double integrator's bins halve down from table_speed; a speed picks the first bin
+    """The double integrator's bins split table_speed evenly; a speed picks the first bin
     whose disc holds it, and one above the last bin is flagged (the layer then takes the
     certified bound at that speed); robots without a speed have one unbounded bin."""
     from calm_jax.model.lipschitz import speed_bin
 
     dyn = DoubleIntegrator(table_speed=1.6)
-    assert dyn.speed_bins == (0.2, 0.4, 0.8, 1.6)
-    for speed, want in [(0.0, (0, False)), (0.2, (0, False)), (0.21, (1, False)),
+    assert dyn.speed_bins == pytest.approx((0.4, 0.8, 1.2, 1.6))
+    for speed, want in [(0.0, (0, False)), (0.4, (0, False)), (0.41, (1, False)),
                         (1.6, (3, False)), (1.61, (3, True))]:
         i, beyond = speed_bin(dyn, jnp.asarray(speed))
         assert (int(i), bool(beyond)) == want, speed

@@ -22,8 +22,9 @@ step's filter is feasible inside the acceleration box (the filter reports the st
 is not).
 
 Speed-local constants: the Lipschitz constants grow with the speed, so the tables are binned
-over nested speed discs |v| <= s_i (:attr:`DoubleIntegrator.speed_bins`, halving down from
-``table_speed``) and read at the true speed's bound |v_hat| + eps_v; above the last bin the
+over nested speed discs |v| <= s_i (:attr:`DoubleIntegrator.speed_bins`, equal steps up to
+``table_speed``: the margin jumps where a step crosses a bin edge, and equal bins keep the
+jump small) and read at the true speed's bound |v_hat| + eps_v; above the last bin the
 layer takes :meth:`DoubleIntegrator.lipschitz_sup` at that speed, so no velocity box is a
 precondition. The velocity sensor's error is at most ``velocity_error`` [m/s]: the error blocks
 are the position (eps_p) and the velocity (velocity_error). The step is integrated exactly
@@ -59,11 +60,11 @@ class DoubleIntegrator:
     barrier_offset: float = 0.0
     BARRIERS = ("hocbf", "braking")
     SPEED_BINS = 4
-    """How many speed bins: s_i = table_speed / 2^(S - i), i = 1..S."""
+    """How many speed bins: s_i = table_speed i / S, i = 1..S."""
 
     @property
     def speed_bins(self) -> tuple:
-        return tuple(self.table_speed / 2 ** (self.SPEED_BINS - i)
+        return tuple(self.table_speed * i / self.SPEED_BINS
                      for i in range(1, self.SPEED_BINS + 1))
 
     def drift(self, x):

@@ -8,7 +8,7 @@ dynamics:
   alpha1: 2.0          # hocbf: psi_1 = h' + alpha1 h [1/s]
   braking: 0.6         # braking: a_b [m/s^2], below every level's accel_ratio * v_max
   accel_ratio: 2.0     # |a_i| <= accel_ratio * v_max [1/s]
-  table_speed: 1.6     # the last speed bin's |v| [m/s] (bins halve down from it; above: exact bounds)
+  table_speed: 1.6     # the last speed bin's |v| [m/s] (4 equal bins up to it; above: exact bounds)
   velocity_error: 0.05 # the velocity sensor's error bound [m/s]
   velocity_gain: 4.0   # nominal a = velocity_gain * (v_des - v) [1/s]
 robot:
