@@ -154,7 +154,8 @@ class SafetyLayer:
             L = jnp.where(is_r2, env, tables.global_L[run.world_index, bin_index])
             if math.isfinite(dyn.speed_bins[-1]):  # above the last bin: the certified bound
                 rb = world.barrier_radii
-                L = jnp.where(beyond, analytic_sup(rb, rb, dyn, speed).T, L)
+                L = jnp.where(beyond & world.obstacle_mask[:, None],
+                              analytic_sup(rb, rb, dyn, speed).T, L)
         with jax.named_scope("barrier"):
             h, lfh, lgh = barrier_terms(x_hat, world, dyn)
             a, b = margin_coefficients(L, bounds, run.gamma)
