@@ -19,7 +19,7 @@ from calm_jax.dynamics import DYNAMICS, DoubleIntegrator, Unicycle, make_dynamic
 from calm_jax.model.barrier import circle_barrier, lie_derivatives, obstacle_barrier
 
 ROBOTS = {"unicycle": Unicycle(), "double_integrator": DoubleIntegrator()}
-BARRIERS = {"unicycle-body": Unicycle(), "unicycle-lookahead": Unicycle(barrier="lookahead"),
+BARRIERS = {"unicycle-body": Unicycle(barrier="body"), "unicycle-lookahead": Unicycle(),
             "double_integrator-braking": DoubleIntegrator(barrier="braking"),
             "double_integrator-hocbf": DoubleIntegrator()}
 """Every barrier of every robot (the bounds and the body-safety argument differ by barrier)."""
@@ -155,7 +155,7 @@ def test_every_dynamics_has_a_config_file_and_takes_its_schema_fields():
     ({"dynamics.name": "double_integrator", "dynamics.braking": 1.2},
      "dynamics.braking", "below every level's acceleration bound"),
     ({"dynamics.name": "unicycle", "dynamics.barrier": "braking"}, "dynamics.barrier",
-     "one of ['body', 'lookahead']"),
+     "one of ['lookahead', 'body']"),
     ({"dynamics.barrier": "body"}, "dynamics.barrier", "parameter of unicycle"),
     ({"dynamics.name": "unicycle", "dynamics.lookahead": 0.0}, "dynamics.lookahead", "(0, 10]"),
     ({"dynamics.name": "unicycle", "dynamics.v_min_ratio": 2.0}, "dynamics.v_min_ratio",

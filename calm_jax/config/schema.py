@@ -137,8 +137,8 @@ class DynamicsConf:
     # (calm_jax.dynamics.parameters); setting one another robot has no use for is an error.
     barrier: str | None = checked(  # the CBF (null: the robot's default; validate checks it)
         None, ("cross", "dynamics.name"), "")
-    lookahead: float = checked(  # unicycle: look-ahead distance l of the tracking point [m]
-        0.1, ("above", 0, 10), "must be finite and in (0, 10] m")
+    lookahead: float = checked(  # unicycle: look-ahead distance l (tracking, barrier point) [m]
+        0.03, ("above", 0, 10), "must be finite and in (0, 10] m")
     v_min_ratio: float = checked(  # unicycle: v >= v_min_ratio * v_max (0: no reversing)
         -0.5, ("closed", -1, 1), "must be finite and in [-1, 1]")
     turn_ratio: float = checked(  # unicycle: |omega| <= turn_ratio * v_max [rad/m]

@@ -1,4 +1,5 @@
-"""A unicycle: the nominal controller steers a look-ahead point, the barrier guards the body.
+"""A unicycle: the nominal controller steers a look-ahead point; the barrier acts on it too
+(default) or on the body.
 
 State x = (p_x, p_y, theta), the axle position and heading. Inputs u = (v, w): the forward
 speed v [m/s] and the turn input w = l omega [m/s], the turn rate omega scaled by the look-ahead
@@ -7,14 +8,16 @@ distance l, so that the look-ahead point q = p + l e(theta) moves with q' = R(th
 
 Two barriers (``barrier``), both relative degree 1 with L_f B = 0:
 
-* ``body`` (default): B(x) = h(p), the body position's own circle barrier. L_g B = (n . e, 0)
-  (n the obstacle's unit normal at p): the filter changes only the forward speed, and u = 0
-  always satisfies B' >= -gamma B, so B is a valid CBF. The heading error enters the margin
-  only through b (|D_theta L_g B| <= 1), not a (D_theta B = 0): the body barrier costs the
-  margin what the single integrator's does.
-* ``lookahead``: B(x) = ||q - c|| - (r + d_robot / 2 + l), the barrier of q, whose radius is
-  inflated by l: since ||p - q|| = l, B >= 0 gives ||p - c|| >= r + d_robot / 2. L_g B =
-  R(theta)^T n has norm 1 (the filter steers too), at the price of l of clearance.
+* ``lookahead`` (default): B(x) = ||q - c|| - (r + d_robot / 2 + l), the barrier of q, its
+  radius inflated by l: since ||p - q|| = l, B >= 0 gives ||p - c|| >= r + d_robot / 2.
+  L_g B = R(theta)^T n has norm 1, so the filter steers too (within the turn box
+  |w| <= l turn_ratio v_max), at the price of l of clearance: l trades clearance for
+  steering.
+* ``body``: B(x) = h(p), the body position's own circle barrier. L_g B = (n . e, 0) (n the
+  obstacle's unit normal at p): u = 0 always satisfies B' >= -gamma B, so B is a valid CBF,
+  and the heading error enters the margin only through b (|D_theta L_g B| <= 1), not a
+  (D_theta B = 0); but the filter cannot steer, only slow down or reverse (docs/robots.md
+  measures what that costs).
 
 Input box at the speed cap v_max: v in [v_min_ratio v_max, v_max], |omega| <= turn_ratio v_max
 (|w| <= l turn_ratio v_max): the supervisor's levels scale both bounds. The heading sensor's
@@ -36,8 +39,8 @@ from calm_jax.dynamics.noise import bounded_noise
 class Unicycle:
     """See the module doc and :class:`calm_jax.dynamics.Dynamics`."""
 
-    lookahead: float = 0.1
-    barrier: str = "body"
+    lookahead: float = 0.03
+    barrier: str = "lookahead"
     v_min_ratio: float = -0.5
     turn_ratio: float = 10.0
     heading_error: float = 0.05
@@ -45,7 +48,7 @@ class Unicycle:
     input_dim: int = 2
     error_blocks: int = 2
     speed_bins = (math.inf,)  # no speed: one bin
-    BARRIERS = ("body", "lookahead")
+    BARRIERS = ("lookahead", "body")
 
     @property
     def barrier_offset(self) -> float:
