@@ -36,10 +36,9 @@ def make_dynamics(conf) -> Dynamics:
     :class:`calm_jax.config.schema.DynamicsConf` or a bare name."""
     if isinstance(conf, str):
         return DYNAMICS[conf]()
-    cls = DYNAMICS[conf.name]
-    kinds = {f.name: f.type for f in dataclasses.fields(cls)}
-    return cls(**{k: getattr(conf, k) if kinds[k] in (str, "str") else float(getattr(conf, k))
-                  for k in parameters(conf.name) if getattr(conf, k) is not None})
+    values = {k: getattr(conf, k) for k in parameters(conf.name)}
+    return DYNAMICS[conf.name](**{k: v if isinstance(v, str) else float(v)
+                                  for k, v in values.items() if v is not None})
 
 
 __all__ = ["DYNAMICS", "SINGLE_INTEGRATOR", "DoubleIntegrator", "Dynamics", "SingleIntegrator",

@@ -14,6 +14,8 @@ import numpy as np
 
 METRICS_FILE = "metrics.json"
 RECORDS_FILE = "records.npz"
+RUNS_FILE, SUMMARY_FILE = "runs.csv", "summary.json"
+"""A seed study's per-run table and summary (:mod:`calm_jax.run.study`)."""
 
 
 def check_output_dir(path: str | os.PathLike, prog: str) -> Path:

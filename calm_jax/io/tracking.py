@@ -26,8 +26,7 @@ from typing import Any
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
-METRICS_FILE, SUMMARY_FILE, RUNS_FILE = "metrics.json", "summary.json", "runs.csv"
-"""What the jobs write (calm_jax.io.files.METRICS_FILE, calm_jax.run.study's files)."""
+from calm_jax.io.files import METRICS_FILE, RUNS_FILE, SUMMARY_FILE
 
 
 def flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
@@ -108,17 +107,14 @@ class MLflowCallback(Callback):
             mlflow.log_params({k: (json.dumps(v) if isinstance(v, list | dict) else str(v))[:500]
                                for k, v in flatten(task).items()})
             mlflow.set_tag("hydra.output_dir", str(out))
-            files: tuple[str, ...] = ()
-            if failed:
-                pass
-            elif (out / SUMMARY_FILE).exists():
-                mlflow.log_metrics(study_metrics(json.loads((out / SUMMARY_FILE).read_text())))
-                files = (SUMMARY_FILE, RUNS_FILE)
-            elif (out / METRICS_FILE).exists():
-                mlflow.log_metrics(job_metrics(json.loads((out / METRICS_FILE).read_text())))
-                files = (METRICS_FILE,)
-            for f in files:
-                if (out / f).exists():
-                    mlflow.log_artifact(str(out / f))
+            if not failed:
+                for name, figures, files in ((SUMMARY_FILE, study_metrics, (RUNS_FILE,)),
+                                             (METRICS_FILE, job_metrics, ())):
+                    if (out / name).exists():  # (a study's folder, else a job's)
+                        mlflow.log_metrics(figures(json.loads((out / name).read_text())))
+                        for f in (name, *files):
+                            if (out / f).exists():
+                                mlflow.log_artifact(str(out / f))
+                        break
         finally:
             mlflow.end_run(status="FAILED" if failed else "FINISHED")

@@ -28,6 +28,7 @@ from pathlib import Path
 
 from calm_jax.config import schema
 from calm_jax.io.files import write_json
+from calm_jax.run.engine import job_key
 from calm_jax.run.provenance import code_identity
 
 LAUNCHERS = ("local", "submitit_local", "submitit_slurm")
@@ -43,8 +44,7 @@ def study_key(base: schema.Config, sc: schema.StudyConf) -> str:
     """The identity of a study's rows (sha256 hex): its base config and its row-changing
     settings."""
     study = {k: v for k, v in dataclasses.asdict(sc).items() if k not in _NOT_KEYED}
-    key = json.dumps({"base": dataclasses.asdict(base), "study": study}, sort_keys=True,
-                     default=str)
+    key = json.dumps({"base": job_key(base), "study": study}, sort_keys=True, default=str)
     return hashlib.sha256(key.encode()).hexdigest()
 
 

@@ -50,7 +50,7 @@ from calm_jax.core import tree
 from calm_jax.core.constants import ROBOT_NAMES
 from calm_jax.dynamics import SINGLE_INTEGRATOR, Dynamics
 from calm_jax.io import plots
-from calm_jax.io.files import write_atomic, write_json
+from calm_jax.io.files import RUNS_FILE, SUMMARY_FILE, write_atomic, write_json
 from calm_jax.model.lipschitz import LipschitzTables, build_tables
 from calm_jax.run import report, runtime, stats
 from calm_jax.run.engine import Engine, compile_count
@@ -59,7 +59,7 @@ from calm_jax.run.shards import LAUNCHERS, ShardStore, study_key, submit
 from calm_jax.worlds.builders import random_cluttered_world, random_world_problems
 from calm_jax.worlds.world import World, narrowest_opening
 
-CSV_FILE, SUMMARY_FILE, FIGURE_FILE = "runs.csv", "summary.json", "study.png"
+CSV_FILE, FIGURE_FILE = RUNS_FILE, "study.png"
 ID_COLUMNS = ("world_seed", "robot", "noise_seed", "narrowest_opening")
 EXTRA_COLUMNS = ("status", "certificate", "final_progress", "mean_margin")
 COLUMNS = ID_COLUMNS + report.METRIC_KEYS + EXTRA_COLUMNS
@@ -121,7 +121,7 @@ def build_tables_batched(table_seeds, worlds: World, cell: float, n_pairs: int, 
     return fn(keys, worlds)
 
 
-def _check_study(sc: schema.StudyConf, out) -> None:
+def _check_study(sc: schema.StudyConf, out: str | Path | None) -> None:
     p = []
     for name, lo in (("n", 1), ("seeds_per_world", 1), ("chunk_worlds", 1), ("table_batch", 1),
                      ("n_global_pairs", 1), ("n_obstacles", 2), ("workers", 1)):
@@ -266,6 +266,13 @@ def run_shard(cfg: schema.Config, sc: schema.StudyConf, out: str, i: int) -> Non
     _store(plan, out).save(i, shard_result(Engine(), plan, i))
 
 
+def _parts(results) -> dict[str, float]:
+    """The worlds / tables / rollouts seconds summed over shard results."""
+    results = list(results)
+    return {k: sum(r["timing"][k] for r in results) for k in ("worlds_s", "tables_s",
+                                                                "rollouts_s")}
+
+
 def _store(plan: _Plan, out) -> ShardStore:
     return ShardStore(Path(out), study_key(plan.base, plan.sc))
 
@@ -301,8 +308,6 @@ def run_study(cfg: schema.Config, sc: schema.StudyConf | None = None, *,
             say(f"study: {len(results)} of {plan.n_shards} shard(s) done by an earlier run "
                 f"({Path(out) / 'shards'}); computing the other {plan.n_shards - len(results)}")
     missing = [i for i in range(plan.n_shards) if i not in results]
-    timing = {"worlds_s": 0.0, "tables_s": 0.0, "rollouts_s": 0.0}
-    t_loop, done = time.perf_counter(), sum(len(r["rows"]) for r in results.values())
     if sc.launcher != "local" and missing:
         submit(missing, functools.partial(run_shard, cfg, sc, str(out)), sc,
                Path(out) / "submitit", say)
@@ -311,22 +316,23 @@ def run_study(cfg: schema.Config, sc: schema.StudyConf | None = None, *,
             if results[i] is None:
                 raise RuntimeError(f"study: shard {i} finished on submitit but left no valid "
                                    f"file at {store.path(i)}")
-    for i in missing if sc.launcher == "local" else ():
-        results[i] = shard_result(engine, plan, i)
-        if store is not None:
-            store.save(i, results[i])
-        done += len(results[i]["rows"])
-        timing = {k: timing[k] + results[i]["timing"][k] for k in timing}
-        say(_progress_line(done, len(plan.runs), time.perf_counter() - t_loop, timing))
+    else:
+        t_loop, before = time.perf_counter(), sum(len(r["rows"]) for r in results.values())
+        for n, i in enumerate(missing, 1):
+            results[i] = shard_result(engine, plan, i)
+            if store is not None:
+                store.save(i, results[i])
+            done = [results[j] for j in missing[:n]]
+            say(_progress_line(before + sum(len(r["rows"]) for r in done), len(plan.runs),
+                               time.perf_counter() - t_loop, _parts(done)))
     rows = [row for i in range(plan.n_shards) for row in results[i]["rows"]]
     failed = {k: v for i in range(plan.n_shards) for k, v in results[i]["failed"].items()}
     wall = time.perf_counter() - t_start
-    timing = {"wall_s": wall} | {k: sum(results[i]["timing"][k] for i in results)
-                                 for k in timing} | {
+    timing = {"wall_s": wall} | _parts(results.values()) | {
         "runs_per_s": len(plan.runs) / wall, "peak_rss_mib": peak_rss_mib(),
         "compiles": compile_count(), "backend": jax.default_backend(),
-        "shards": plan.n_shards, "shards_computed_here": len(missing)
-        if sc.launcher == "local" else 0}
+        "shards": plan.n_shards,
+        "shards_computed_here": len(missing) if sc.launcher == "local" else 0}
     summary = summarize(rows, sc, plan.base, timing)
     summary["failed_reasons"] = dict(list(failed.items())[:10])
     return {"rows": rows, "summary": summary}
