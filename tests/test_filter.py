@@ -22,7 +22,10 @@ from helpers.filter_problems import (  # noqa: E402
     N_INSTANCES,
     TARGET,
     as_float32,
+    batched_filter,
     batched_grads,
+    batched_grads_half_planes,
+    batched_half_planes,
     batched_losses,
     check_contract,
     check_least_violating,
@@ -69,6 +72,44 @@ def test_half_planes_match_quadprog():
     assert worst_du <= 1e-9  # exact closed forms (measured 7.7e-15)
     assert worst_slack >= -1e-9
     assert not disagree
+
+
+def test_half_plane_and_cone_paths_agree():
+    """The half-plane path (``b = None``: rounds along the rows' lines; run_batch's for these
+    instances) and the cone path (the same rows, ``b = 0`` given) return the same flags and
+    optimum (1e-9 in float64); in float32 the half-plane optimum is within 1e-5 of quadprog's;
+    and on the generic instances of the finite-difference test both paths have the same
+    gradients. (Three compiles of their own, about 20 s.)"""
+    rng = np.random.default_rng(0)  # test_half_planes_match_quadprog's instances
+    instances = [random_instance(rng, cone=False) for _ in range(N_INSTANCES)]
+    batch = stack_instances(instances)
+    half = run_batch(batch)
+    cone = jax.tree.map(np.asarray, batched_filter(*filter_args(batch)))
+    np.testing.assert_array_equal(half.feasible, cone.feasible)
+    ok = half.feasible & half.converged & cone.converged
+    np.testing.assert_allclose(half.u[ok], cone.u[ok], rtol=0, atol=1e-9)
+
+    f32 = jax.tree.map(np.asarray, batched_half_planes(*filter_args(batch, np.float32)))
+    rel_du = []
+    for n in np.flatnonzero(f32.feasible):
+        G, c, _ = live_rows(instances[n])
+        u_ref = qp_reference(instances[n]["u_nom"], G, c, instances[n]["v"])
+        if u_ref is not None:
+            rel_du.append(np.linalg.norm(f32.u[n] - u_ref) / (1.0 + np.linalg.norm(u_ref)))
+    print(f"\nfloat32 half-plane path: {len(rel_du)} compared with quadprog, max relative "
+          f"|u - u_qp| {max(rel_du):.1e}")
+    assert len(rel_du) > N_INSTANCES // 3 and max(rel_du) <= 1e-5  # (measured 5.1e-7)
+
+    rng = np.random.default_rng(8)  # test_gradients_match_finite_differences's half-planes
+    grads = stack_instances([random_instance(rng, False, k_max=K_SMALL, degenerate=False)
+                             for _ in range(N_GRAD)])
+    (d_unom, d_G, d_c, _), feasible = batched_grads(*filter_args(grads))
+    (h_unom, h_G, h_c), _ = batched_grads_half_planes(*filter_args(grads))
+    live = np.asarray(feasible)
+    assert live.mean() > 0.3
+    for d, h in ((d_unom, h_unom), (d_G, h_G), (d_c, h_c)):
+        np.testing.assert_allclose(np.asarray(h)[live], np.asarray(d)[live], rtol=1e-6,
+                                   atol=1e-9)
 
 
 def test_cones_match_clarabel():

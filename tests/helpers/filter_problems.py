@@ -205,11 +205,30 @@ def filter_one(u_nom, G, c, b, mask, v):
     return safety_filter(u_nom, G, c, v, b, mask=mask)
 
 
+def half_planes_one(u_nom, G, c, b, mask, v):
+    """The filter on half-plane rows (``b = None``: the rounds along the rows' lines) on one
+    instance whose ``b`` is zero."""
+    return safety_filter(u_nom, G, c, v, None, mask=mask)
+
+
 batched_filter = jax.jit(jax.vmap(filter_one))
 """The rollout's filter on a batch (N, K, ...) -> FilterResult with a leading N."""
 batched_filter_all_rows = jax.jit(jax.vmap(
     lambda u_nom, G, c, b, mask, v: safety_filter(u_nom, G, c, v, b, mask=mask, working_set=None)))
 """The filter with all rows in one round (working_set=None) on a batch."""
+batched_half_planes = jax.jit(jax.vmap(half_planes_one))
+""":func:`half_planes_one` on a batch."""
+batched_half_planes_all_rows = jax.jit(jax.vmap(
+    lambda u_nom, G, c, b, mask, v: safety_filter(u_nom, G, c, v, None, mask=mask,
+                                                  working_set=None)))
+"""The same with all rows in one round."""
+
+
+def half_planes(batch):
+    """Whether every row of ``batch`` has ``b = 0``: :func:`run_batch` and :func:`run_all_rows`
+    then pass ``b = None``, the filter's half-plane path (the cone path solves the same
+    problems; tests/test_filter.py's ``test_half_plane_and_cone_paths_agree`` compares them)."""
+    return not np.any(batch["b"])
 filter_small = jax.jit(filter_one)
 """The filter on one instance (a K_SMALL-row one in every test: one compile per dtype and box
 form)."""
@@ -222,8 +241,10 @@ filter_small_conservative = jax.jit(
 
 
 def run_batch(batch):
-    """:data:`batched_filter` on a batch -> FilterResult of numpy arrays."""
-    out = batched_filter(*(batch[k] for k in FIELDS))
+    """:data:`batched_filter` on a batch (:data:`batched_half_planes` if
+    :func:`half_planes`) -> FilterResult of numpy arrays."""
+    program = batched_half_planes if half_planes(batch) else batched_filter
+    out = program(*(batch[k] for k in FIELDS))
     return jax.tree.map(np.asarray, out)
 
 
@@ -237,7 +258,8 @@ def box_array(v):
 
 
 def run_all_rows(batch):
-    """:data:`batched_filter_all_rows` on a batch whose rows past K_ALL are masked: the first
+    """:data:`batched_filter_all_rows` (:data:`batched_half_planes_all_rows` if
+    :func:`half_planes`) on a batch whose rows past K_ALL are masked: the first
     K_ALL rows, the boxes as arrays (:func:`box_array`), in calls of N_ALL instances (the last
     padded with copies of instance 0), so every test's all-rows runs share one program (in
     tests/test_filter_box.py too) -> FilterResult of numpy arrays (N, ...)."""
@@ -245,12 +267,13 @@ def run_all_rows(batch):
     batch = {k: x[:, :K_ALL] if k in ("G", "c", "b", "mask") else x for k, x in batch.items()}
     batch["v"] = box_array(batch["v"])
     n = batch["u_nom"].shape[0]
+    program = batched_half_planes_all_rows if half_planes(batch) else batched_filter_all_rows
     outs = []
     for start in range(0, n, N_ALL):
         idx = np.arange(start, start + N_ALL)
         idx = np.where(idx < n, idx, 0)
         chunk = {k: np.asarray(x)[idx] for k, x in batch.items()}
-        outs.append(jax.tree.map(np.asarray, batched_filter_all_rows(*filter_args(chunk))))
+        outs.append(jax.tree.map(np.asarray, program(*filter_args(chunk))))
     return jax.tree.map(lambda *xs: np.concatenate(xs)[:n], *outs)
 
 
@@ -480,13 +503,17 @@ def solve_padded(*problem):
 TARGET = np.array([0.3, -0.2])
 
 
-def loss(u_nom, G, c, b, mask, v):
-    """``||u - TARGET||^2 + sum(u)`` of the filter's u (one instance) -> (loss, feasible)."""
-    out = safety_filter(u_nom, G, c, v, b, mask=mask)
+def loss(u_nom, G, c, b, mask, v, solve=filter_one):
+    """``||u - TARGET||^2 + sum(u)`` of the filter's u (one instance; ``solve`` one of the
+    filters above) -> (loss, feasible)."""
+    out = solve(u_nom, G, c, b, mask, v)
     return jnp.sum((out.u - TARGET) ** 2) + jnp.sum(out.u), out.feasible
 
 
 batched_grads = jax.jit(jax.vmap(jax.grad(loss, argnums=(0, 1, 2, 3), has_aux=True)))
 """((d u_nom, d G, d c, d b), feasible) of :func:`loss` on a batch (N_GRAD in every test)."""
+batched_grads_half_planes = jax.jit(jax.vmap(jax.grad(
+    lambda *args: loss(*args, solve=half_planes_one), argnums=(0, 1, 2), has_aux=True)))
+"""((d u_nom, d G, d c), feasible) of :func:`loss` through :func:`half_planes_one`."""
 batched_losses = jax.jit(jax.vmap(loss))
 """(loss (N,), feasible (N,)) on a batch."""

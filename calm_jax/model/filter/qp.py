@@ -39,6 +39,12 @@ candidate is clipped into the box and checked by direct evaluation of its slacks
 one that satisfies every row up to a rounding-level tolerance wins (extra candidates are
 therefore harmless).
 
+**Half-plane rows** (``b`` None, or ``norm_bound="conservative"``; static) need fewer
+candidates: where ``clip(u_nom)`` is infeasible, some row is active at the optimum, and on
+that row's boundary line the optimum is the point nearest ``u_nom`` that the other rows and
+the box allow, a clipped interval of the line's parameter. So ``clip(u_nom)`` and one such
+point per row are all the candidates (:func:`_line_points`).
+
 **Working set (exact pruning).** Enumerating all K rows costs O(K^2) candidates times O(K)
 slack evaluations. The problem restricted to a subset W of the rows is a relaxation of the full
 one, so its optimum is the full optimum exactly when it satisfies every row. The filter
@@ -361,7 +367,7 @@ def _select(groups, rows, u_nom, box, rtol, minmax):
 def _pick(x, i):
     """``x[i]`` for a small static-size ``x`` and a traced index (a one-hot sum, which keeps
     the derivative with respect to ``x``)."""
-    return jnp.sum(jnp.where(jnp.arange(x.shape[0]) == i, x, 0.0))
+    return jnp.sum(jnp.where(jnp.arange(x.shape[0]) == i, x, 0))
 
 
 def _top(key, k):
@@ -436,6 +442,77 @@ def _qp_point(group, index, rows, with_box, u_nom, box, mu_k):
     u = jnp.where(group == 0, jnp.where(index == 0, u_box, 0.0),
                   jnp.where(group == 1, u_proj, u_vertex))
     return box.clip(u)
+
+
+# ---------------------------------------------------------------------------------------------
+# The QP on a working set of half-plane rows (b = 0), along the rows' boundary lines.
+
+LINE_DEAD_ZONE = 8.0
+"""Rows whose direction along a line is below this many ulps of ``|G_i| |G_j|`` bound no
+parameter on it (parallel rows: their slack is constant along the line, and is checked at the
+line's point). Identical rows give exactly 0 in exact arithmetic, but XLA may contract the
+products into fused multiply-adds differently in different copies of the expression, so the
+rounded value can take either sign."""
+
+
+def _line_points(rows, with_box, ux, uy):
+    """For each half-plane row ``i`` of ``rows`` (k, ``b = 0``), the point nearest
+    ``u_nom = (ux, uy)`` on its boundary line ``G_i . u = c_i`` subject to every other row and
+    the box faces of ``with_box`` (k + 4 rows: ``rows`` then the faces).
+
+    On the line ``u(t) = p_i + t d_i`` (``p_i`` the foot of the perpendicular from ``u_nom``,
+    ``d_i = (-G_i,y, G_i,x)``) each row ``j`` is ``q_j t >= -r_j`` with ``q_j = G_j . d_i``,
+    ``r_j = G_j . p_i - c_j``: a lower bound on ``t`` where ``q_j > 0``, an upper one where
+    ``q_j < 0``. The point is ``t = clip(0, t_lo, t_hi)``; it satisfies every row when the
+    interval is not empty (the caller checks it by evaluation, which also decides rows parallel
+    to the line and empty intervals). The QP on these rows has its optimum at ``clip(u_nom)``
+    when that is feasible, and otherwise on the line of a row active there, where it is that
+    line's point: so the cheapest feasible candidate is the optimum, exactly.
+
+    -> ``(px, py, stop)``, each ``(k,)``: the points, and the row of ``with_box`` whose bound
+    stops each (-1 where ``t = 0``, the foot itself), which names its closed form
+    (:func:`_line_point`)."""
+    k, width = rows.c.shape[0], with_box.c.shape[0]
+    gx, gy = rows.gx[:, None], rows.gy[:, None]  # (k, 1): line i
+    g2 = gx * gx + gy * gy
+    lam = _safe_div(rows.c[:, None] - gx * ux - gy * uy, g2, g2 > 0)
+    px, py = ux + lam * gx, uy + lam * gy
+    hx, hy, hc = with_box.gx[None, :], with_box.gy[None, :], with_box.c[None, :]  # (1, k + 4)
+    q = hx * -gy + hy * gx  # (k, k + 4)
+    r = hx * px + hy * py - hc
+    eps = float(jnp.finfo(q.dtype).eps)
+    zone = LINE_DEAD_ZONE * eps * rows.g_norm[:, None] * with_box.g_norm[None, :]
+    other = np.arange(k)[:, None] != np.arange(width)[None, :]  # (a line's own row: no bound)
+    t = _safe_div(-r, q, jnp.abs(q) > zone)
+    lower, upper = other & (q > zone), other & (q < -zone)
+    t_lo = jnp.max(jnp.where(lower, t, -jnp.inf), 1)
+    t_hi = jnp.min(jnp.where(upper, t, jnp.inf), 1)
+    j = np.arange(width)[None, :]
+    j_lo = jnp.min(jnp.where(lower & (t == t_lo[:, None]), j, width), 1)
+    j_hi = jnp.min(jnp.where(upper & (t == t_hi[:, None]), j, width), 1)
+    floor = jnp.maximum(t_lo, 0.0)
+    stop = jnp.where(t_hi < floor, j_hi, jnp.where(t_lo > 0.0, j_lo, -1)).astype(jnp.int32)
+    t = jnp.minimum(floor, t_hi)
+    t = jnp.where(jnp.isfinite(t), t, 0.0)  # (a bound that overflowed: the point is checked)
+    return px[:, 0] - t * rows.gy, py[:, 0] + t * rows.gx, stop
+
+
+def _line_point(group, index, rows, with_box, u_nom, box):
+    """The closed form of line candidate ``(group, index)`` on half-plane ``rows`` (k),
+    clipped into the box: group 0 is ``clip(u_nom)``; group 1, ``index = i (k + 5) + stop + 1``
+    (:func:`_line_points`' ``stop``), the foot of the perpendicular from ``u_nom`` on row
+    ``i``'s line (``stop = -1``) or that line's crossing with row ``stop`` of ``with_box``."""
+    k = rows.c.shape[0]
+    i, j = index // (k + 5), index % (k + 5) - 1
+    gxi, gyi, ci = (_pick(x, i) for x in (rows.gx, rows.gy, rows.c))
+    gxj, gyj, cj = (_pick(x, jnp.maximum(j, 0)) for x in (with_box.gx, with_box.gy, with_box.c))
+    g2 = gxi * gxi + gyi * gyi
+    lam = _safe_div(ci - gxi * u_nom[0] - gyi * u_nom[1], g2, g2 > 0)
+    foot = jnp.stack([u_nom[0] + lam * gxi, u_nom[1] + lam * gyi])
+    det = gxi * gyj - gyi * gxj
+    cross = jnp.stack([_safe_div(ci * gyj - cj * gyi, det, det != 0),
+                       _safe_div(gxi * cj - gxj * ci, det, det != 0)])
+    return box.clip(jnp.where(group == 0, u_nom, jnp.where(j < 0, foot, cross)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -603,13 +680,16 @@ def _rounds(solve, first, args, init, max_rounds, k):
     return while_live(lambda s: ~s.done & (s.rounds < max_rounds), round_, args, init)
 
 
-def _qp_phase(rows, faces, u_nom, box, k, box_ok, rtol, projection_steps, max_rounds):
+def _qp_phase(rows, faces, u_nom, box, k, box_ok, rtol, projection_steps, max_rounds,
+              half_planes):
     """The QP on stop-gradient ``rows`` (K), box ``box`` (:class:`_Box`) and its normalised
     face rows ``faces`` (4) on working sets of ``k`` rows, the first the rows most violated at
     ``clip(u_nom)`` -> :class:`_Round`
     (``certified``: the optimum of all rows; done and not certified: the relaxation on ``W``
     is infeasible, hence so is the full problem). ``box_ok``: ``clip(u_nom)`` is feasible,
-    nothing to do."""
+    nothing to do. ``half_planes`` (static): every row has ``b = 0``; a round then solves its
+    relaxation along the rows' boundary lines (:func:`_line_points`: ``k + 1`` candidates),
+    else by the closed forms 1-4 (:func:`_qp_candidates`)."""
     zero = jnp.zeros((), jnp.int32)
 
     @jax.named_scope("qp_round")
@@ -617,10 +697,20 @@ def _qp_phase(rows, faces, u_nom, box, k, box_ok, rtol, projection_steps, max_ro
         rows, faces, u_nom, box = a
         rw = _take_rows(rows, W)
         wb = _with_box(rw, faces)
-        groups, mu = _qp_candidates(rw, wb, u_nom[0], u_nom[1], projection_steps)
-        group, index = _select(groups, rw, u_nom, box, rtol, minmax=False)
-        mu_k = _pick(mu, jnp.minimum(index, rw.c.shape[0] - 1))
-        u = _qp_point(group, index, rw, wb, u_nom, box, mu_k)
+        if half_planes:
+            px, py, stop = _line_points(rw, wb, u_nom[0], u_nom[1])
+            group, line = _select([(u_nom[0][None], u_nom[1][None]), (px, py)], rw, u_nom,
+                                  box, rtol, minmax=False)
+            u = box.clip(jnp.where(group == 0, u_nom,
+                                   jnp.stack([_pick(px, line), _pick(py, line)])))
+            index = jnp.where(group == 0, 0,
+                              line * (k + 5) + _pick(stop, line) + 1).astype(jnp.int32)
+            mu_k = jnp.zeros((), u.dtype)
+        else:
+            groups, mu = _qp_candidates(rw, wb, u_nom[0], u_nom[1], projection_steps)
+            group, index = _select(groups, rw, u_nom, box, rtol, minmax=False)
+            mu_k = _pick(mu, jnp.minimum(index, rw.c.shape[0] - 1))
+            u = _qp_point(group, index, rw, wb, u_nom, box, mu_k)
         slack, tol = _norm_slack(rows, u, rtol)
         violated = slack < -tol
         optimal = ~jnp.any(violated)
@@ -640,7 +730,7 @@ def _qp_phase(rows, faces, u_nom, box, k, box_ok, rtol, projection_steps, max_ro
     return _rounds(solve, first, (rows, faces, u_nom, box), init, max_rounds, k)
 
 
-def _qp_winner(qp: _Round, rows, faces, u_nom, box):
+def _qp_winner(qp: _Round, rows, faces, u_nom, box, half_planes):
     """The QP phase's solution ``qp.u`` with the derivative of its winning closed form on the
     live ``rows``, ``faces``, ``u_nom`` and ``box``. Only a derivative recomputes the closed
     form (a ``custom_jvp``; its value is ``qp.u`` bit for bit): a plain rollout does not pay
@@ -657,6 +747,8 @@ def _qp_winner(qp: _Round, rows, faces, u_nom, box):
 
         def closed_form(rows, faces, u_nom, box):
             live = _take_rows(rows, qp.W)
+            if half_planes:
+                return _line_point(qp.group, qp.index, live, _with_box(live, faces), u_nom, box)
             return _qp_point(qp.group, qp.index, live, _with_box(live, faces), u_nom, box, qp.mu)
 
         return qp.u, jax.jvp(closed_form, primals[1:], tangents[1:])[1]
@@ -788,8 +880,9 @@ def safety_filter(
         (``sqrt(2) v`` for a half-width ``v``; rows become half-planes
         ``G_k u >= c_k + b_k r``), and ``feasible``/``violation`` refer to those half-planes.
       projection_steps: static; Newton steps of each single-row projection (candidate 3).
-        Half-plane rows (``b`` None, or ``norm_bound="conservative"``) take one, which is
-        exact for them.
+        Half-plane rows (``b`` None, or ``norm_bound="conservative"``) take none: their
+        rounds solve along the rows' boundary lines instead (``k + 1`` candidates per round
+        instead of ``2 k (k + 4) + k + 2``; "Half-plane rows" above).
 
     Returns:
       :class:`FilterResult` (``u`` ``(2,)``; scalars ``feasible``, ``violation``, ``active``,
@@ -797,8 +890,7 @@ def safety_filter(
       violation over the box and ``feasible`` is False.
     """
     _check_static(working_set, norm_bound, projection_steps, max_rounds)
-    if b is None or norm_bound == "conservative":  # half-planes: phi is linear in mu
-        projection_steps = 1
+    half_planes = b is None or norm_bound == "conservative"
     # (bounds given as a nested list or tuple take the other operands' dtype, as a Python float)
     operands = ((u_nom, G, c) + (() if isinstance(box, list | tuple) else (box,))
                 + (() if b is None else (b,)))
@@ -842,11 +934,12 @@ def safety_filter(
     u_box = f_box.clip(f_u)
     slack0 = _norm_slack(f_rows, u_box, rtol)[0]
     box_ok = jnp.all(slack0 >= 0)  # clip(u_nom) minimises over the box: then it is the optimum
-    qp = _qp_phase(f_rows, f_faces, f_u, f_box, k, box_ok, rtol, projection_steps, max_rounds)
+    qp = _qp_phase(f_rows, f_faces, f_u, f_box, k, box_ok, rtol, projection_steps, max_rounds,
+                   half_planes)
     mm = _minmax_phase(f_rows, qp.u, f_box, min(n_rows, max(k, MINMAX_ROWS)), qp.certified,
                        rtol, max_rounds)
 
-    u_qp = _qp_winner(qp, rows, faces, u_nom, box)
+    u_qp = _qp_winner(qp, rows, faces, u_nom, box, half_planes)
     u = jnp.where(box_ok, box.clip(u_nom), jnp.where(qp.certified, u_qp, mm.u))
 
     # Truthful flags: every unmasked row against the returned u.
