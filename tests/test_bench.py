@@ -22,7 +22,8 @@ def test_bench_writes_json(tmp_path, capsys, monkeypatch):
     out = tmp_path / "bench.json"
     bench_cli.main(["--batches", "8", "--robots", "r0", "--steps", "4", "--filter-k",
                     str(PADDED_K), "--filter-batch", str(FILTER_BATCH), "--repeats", "1",
-                    "--profile", "--obstacles", "--json", str(out)])
+                    "--profile", "--obstacles", "--lanes", str(FILTER_BATCH), "--json",
+                    str(out)])
     data = json.loads(out.read_text())
     (row,) = data["rollout"]
     assert row["batch"] == 8 and row["steps"] == 4 and row["robot_steps_per_s"] > 0
@@ -48,6 +49,11 @@ def test_bench_writes_json(tmp_path, capsys, monkeypatch):
     assert o["call_ms"] > 0 and o["solves_per_s"] == pytest.approx(
         FILTER_BATCH / (o["call_ms"] / 1e3))
     assert o["mean_rounds"] >= 0 and 0 <= o["feasible_share"] <= 1 and o["dtype"]
+    (n,) = data["lanes"]  # both paths of the loops; the compacted one is the obstacles' program
+    assert n["K"] == PADDED_K and n["lanes"] == FILTER_BATCH and n["default_path"] == "compacted"
+    assert "compacted_compile_s" not in n and n["masked_compile_s"] > 0
+    assert n["compacted_solves_per_s"] > 0 and n["masked_solves_per_s"] > 0
+    assert n["flags_identical"] and n["max_abs_du"] <= 1e-5
     assert data["backend"] and data["jax"] and data["compare"] == []
     assert data["tables"] == [] and data["machine"]["cpu_count"] == os.cpu_count()
     printed = capsys.readouterr().out

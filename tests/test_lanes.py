@@ -53,3 +53,22 @@ def test_unbatched_args_nested_vmap_and_device_groups(monkeypatch):
     np.testing.assert_array_equal(np.asarray(jax.jit(jax.vmap(steps))(x0.reshape(-1))),
                                   ref.reshape(-1))
     assert int(steps(jnp.asarray(27))) == _reference(27, 2)[1]  # unbatched: the plain loop
+
+
+def test_masked_path_equals_the_compacted_one():
+    """The accelerator's path (one masked loop over every lane) gives every lane the iterations
+    of the CPU's compacted path, across chunk boundaries; a bad path name is refused."""
+    n = 3 * lanes.CHUNK + 5
+    x0 = np.random.default_rng(1).integers(1, 60, n)
+    inc = np.arange(n) % 3 + 1
+    out = {}
+    for path in lanes.PATHS:
+        with lanes.use_path(path):  # (a fresh function per path: jit caches by function)
+            assert lanes.batched_path() == path
+            out[path] = jax.jit(jax.vmap(
+                lambda a, x: lanes.while_live(_live, _collatz, a, (x, 0 * x))))(inc, x0)
+    assert lanes.batched_path() == "compacted"  # (this suite's backend is the CPU)
+    for x, y in zip(*out.values(), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    with pytest.raises(ValueError, match="path must be one of"), lanes.use_path("gpu"):
+        pass

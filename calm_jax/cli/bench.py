@@ -16,6 +16,7 @@ from pathlib import Path
 import jax
 
 from calm_jax.cli import extras
+from calm_jax.core import lanes
 from calm_jax.io.files import check_output_dir, write_json
 from calm_jax.run import bench, runtime
 from calm_jax.run.engine import Engine
@@ -47,6 +48,11 @@ def parser() -> argparse.ArgumentParser:
                          f"circles, at most {bench.OBSTACLES_NEAR} of them near, the rest "
                          "inert; b > 0, a box per instance), K as --filter-k, batch "
                          "--filter-batch")
+    ap.add_argument("--lanes", default="",
+                    help="also time the filter alone on this many obstacle instances (comma-"
+                         "separated, e.g. 100000,1000000; K as --filter-k, 12 is the Gap "
+                         "world's) with each path of its batched loops, lanes compacted (the "
+                         "CPU's) and masked (an accelerator's), and compare their results")
     ap.add_argument("--profile", action="store_true",
                     help="also profile one call of each rollout of at most 2^19 robot-steps "
                          "(jax.profiler): each part of the step's share of the kernel time, and "
@@ -126,6 +132,23 @@ def obstacle_rows(a: argparse.Namespace, programs: dict) -> list[dict]:
     return rows
 
 
+def lanes_rows(a: argparse.Namespace, programs: dict) -> list[dict]:
+    """Time the filter alone at each K and ``--lanes`` count with both loop paths
+    (:func:`calm_jax.run.bench.bench_lanes`), printing a table."""
+    print(f"\nfilter alone on obstacle instances, both paths of the batched loops "
+          f"({jax.default_backend()}: {lanes.batched_path()} by default):")
+    print(f"{'K':>4}{'lanes':>9}{'compacted M/s':>15}{'masked M/s':>12}{'rounds':>8}"
+          f"{'flags equal':>13}{'max |du|':>10}")
+    rows = []
+    for k, n in itertools.product(_ks(a.filter_k or DEFAULT_K), _ks(a.lanes)):
+        r = bench.bench_lanes(k, n, a.repeats, programs)
+        rows.append(r)
+        print(f"{k:>4}{n:>9}{r['compacted_solves_per_s'] / 1e6:>15.3f}"
+              f"{r['masked_solves_per_s'] / 1e6:>12.3f}{r['mean_rounds']:>8.2f}"
+              f"{str(r['flags_identical']):>13}{r['max_abs_du']:>10.1e}", flush=True)
+    return rows
+
+
 def _compare_line(k: int, batch: int, crow: dict) -> str:
     """One K's comparison with cbfpy: our rate, and each backend's with its speedup and its
     largest input difference from ours (or why it failed)."""
@@ -165,7 +188,8 @@ def machine() -> dict:
 
 def write_report(path: str, sections: dict) -> None:
     """Write the machine, JAX's version, backend and devices, and every section's rows
-    (``rollout``, ``filter``, ``tables``, ``compare``, ``obstacles``) to ``path`` (JSON)."""
+    (``rollout``, ``filter``, ``tables``, ``compare``, ``obstacles``, ``lanes``) to ``path``
+    (JSON)."""
     write_json(path, {"machine": machine(), "jax": jax.__version__,
                       "backend": jax.default_backend(),
                       "devices": [str(d) for d in jax.devices()], **sections})
@@ -182,6 +206,7 @@ def run(a: argparse.Namespace) -> dict:
     programs: dict = {}  # (each filter and shape compiled once)
     out["filter"] = filter_rows(a, programs) if a.filter_k else []
     out["obstacles"] = obstacle_rows(a, programs) if a.obstacles else []
+    out["lanes"] = lanes_rows(a, programs) if a.lanes else []
     out["compare"] = compare_rows(a) if a.compare else []
     return out
 
@@ -197,7 +222,8 @@ def main(argv: list[str] | None = None) -> None:
     sections = run(a)
     if a.json:
         write_report(a.json, {k: sections[k] for k in
-                              ("rollout", "filter", "tables", "compare", "obstacles")})
+                              ("rollout", "filter", "tables", "compare", "obstacles",
+                               "lanes")})
 
 
 if __name__ == "__main__":

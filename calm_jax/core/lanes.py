@@ -10,11 +10,19 @@ pays in proportion to the lanes that loop, not to its size. Every lane sees exac
 iterations it would see alone. With several devices the lanes are compacted within each
 device's block of the batch (:func:`_grouped`), so a batch split over devices stays split.
 
+That is the CPU's path. On an accelerator (GPU, TPU) the batched loop is the plain masked one
+(:func:`_masked`): it runs every lane of a round at once, where chunks of :data:`CHUNK` lanes
+would serialise a round into one launch per chunk. Both paths give every lane the same
+iterations, so their results are identical (tests/test_lanes.py); :func:`batched_path` says
+which one a trace takes, and :func:`use_path` sets it (the bench times both).
+
 Derivatives: the loop carries none (custom_vmap has no reverse mode); give it stop-gradient
 inputs and use its outputs as constants, as the filter does.
 """
 
 from __future__ import annotations
+
+import contextlib
 
 import jax
 import jax.numpy as jnp
@@ -23,6 +31,32 @@ from jax.custom_batching import custom_vmap
 CHUNK = 128
 """Lanes per chunk of the compacted body: small enough that a few live lanes cost little,
 large enough that the body stays vectorised."""
+PATHS = ("compacted", "masked")
+"""The batched loop's two paths (:func:`batched_path`)."""
+_chosen: str | None = None  # (set by use_path)
+
+
+def batched_path() -> str:
+    """The path a batched :func:`while_live` traced now takes: what :func:`use_path` set, else
+    ``"compacted"`` where JAX's default backend is the CPU and ``"masked"`` elsewhere."""
+    if _chosen is not None:
+        return _chosen
+    return "compacted" if jax.default_backend() == "cpu" else "masked"
+
+
+@contextlib.contextmanager
+def use_path(path: str):
+    """Trace batched loops with ``path`` (one of :data:`PATHS`) inside the block (programs
+    traced there keep it; a jit cache does not tell the paths apart: trace a fresh
+    function)."""
+    global _chosen
+    if path not in PATHS:
+        raise ValueError(f"path must be one of {PATHS}, got {path!r}")
+    previous, _chosen = _chosen, path
+    try:
+        yield
+    finally:
+        _chosen = previous
 
 
 def while_live(live, body, args, init):
@@ -30,7 +64,8 @@ def while_live(live, body, args, init):
 
     ``live(s)`` -> ``()`` bool and ``body(args, s)`` -> ``s`` are per-instance functions (they
     must not close over traced values: pass those in ``args``). Under ``vmap`` the body runs on
-    the live lanes only (:func:`_grouped`)."""
+    the live lanes only (:func:`_grouped`), or on every lane while any is live
+    (:func:`_masked`; :func:`batched_path`)."""
 
     @custom_vmap
     def loop(args, init):
@@ -42,10 +77,26 @@ def while_live(live, body, args, init):
                                                                              + jnp.shape(x)),
                                    tree, flags)
                       for tree, flags in zip((args, init), in_batched, strict=True))
-        out = _grouped(live, body, args, init, axis_size)
+        grouped = _grouped if batched_path() == "compacted" else _masked
+        out = grouped(live, body, args, init, axis_size)
         return out, jax.tree.map(lambda _: True, out)
 
     return loop(args, init)
+
+
+def _masked(live, body, args, s, n):
+    """The batched loop over ``n`` lanes as one masked loop: each iteration runs the body on
+    every lane and keeps the new state of the live ones, while any lane is live."""
+    del n
+    v_live, v_body = jax.vmap(live), jax.vmap(body)
+
+    def iteration(s):
+        on = v_live(s)
+        new = v_body(args, s)
+        return jax.tree.map(lambda x, y: jnp.where(on.reshape(on.shape + (1,) * (x.ndim - 1)),
+                                                   y, x), s, new)
+
+    return jax.lax.while_loop(lambda s: jnp.any(v_live(s)), iteration, s)
 
 
 def _grouped(live, body, args, s, n):

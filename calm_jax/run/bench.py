@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from calm_jax.config import schema
+from calm_jax.core import lanes as lanes_
 from calm_jax.core.sharding import per_device, shard_runs, stack_params
 from calm_jax.model.filter.qp import safety_filter
 from calm_jax.run import profiling
@@ -163,10 +164,11 @@ def solve(u, g, cc, bb=None):  # b = None: the exact half-plane QP (b known to b
 
 
 def filter_program(programs: dict, fn, args: tuple, batch: int):
-    """The compiled ``jit(per_device(vmap(fn)))`` of ``args``' shapes: from ``programs`` (a
-    dict, shared across calls, so that each function and shape compiles once) or compiled now;
+    """The compiled ``jit(per_device(vmap(fn)))`` of ``args``' shapes, with the batched loops'
+    path of now (:func:`calm_jax.core.lanes.batched_path`): from ``programs`` (a dict, shared
+    across calls, so that each function, shape and path compiles once) or compiled now;
     -> ``(program, compile seconds, None if it was in programs)``."""
-    key = (fn, tuple((x.shape, x.dtype) for x in args))
+    key = (fn, tuple((x.shape, x.dtype) for x in args), lanes_.batched_path())
     if key in programs:
         return programs[key], None
     jitted = jax.jit(per_device(jax.vmap(fn), batch, (True,) * len(args)))
@@ -255,6 +257,37 @@ def bench_obstacles(k: int, batch: int, repeats: int, programs: dict | None = No
     return out | {"call_ms": 1e3 * t, "solves_per_s": batch / t,
                   "mean_rounds": float(jnp.mean(res.rounds)),
                   "feasible_share": float(jnp.mean(res.feasible))}
+
+
+def bench_lanes(k: int, n: int, repeats: int, programs: dict | None = None) -> dict:
+    """The filter alone on ``n`` :func:`obstacle_instances` of K rows with each path of the
+    batched loops (:data:`calm_jax.core.lanes.PATHS`: lanes compacted, the CPU's; masked,
+    an accelerator's), timed interleaved: ``{path}_solves_per_s``, ``{path}_compile_s``
+    (where this call compiled it), ``mean_rounds``, ``flags_identical`` (``feasible``,
+    ``active``, ``converged`` and ``rounds`` of the two results, bit for bit) and
+    ``max_abs_du`` between their inputs (rounding: XLA fuses, hence contracts into
+    multiply-adds, each program's arithmetic its own way)."""
+    programs = {} if programs is None else programs
+    u_nom, G, c, b, v = obstacle_instances(k, n)
+    args = shard_runs(tuple(jnp.asarray(x) for x in (u_nom, G, c, v, b)))
+    out = {"K": k, "lanes": n, "dtype": str(args[0].dtype), "backend": jax.default_backend(),
+           "default_path": lanes_.batched_path()}
+    calls, results = {}, {}
+    for path in lanes_.PATHS:
+        with lanes_.use_path(path):
+            program, compile_s = filter_program(programs, _solve_box, args, n)
+        if compile_s is not None:
+            out[f"{path}_compile_s"] = compile_s
+        calls[path] = functools.partial(program, *args)
+        results[path] = jax.tree.map(np.asarray, calls[path]())
+    compacted, masked = (results[p] for p in lanes_.PATHS)
+    out["flags_identical"] = all(np.array_equal(getattr(compacted, f), getattr(masked, f))
+                                 for f in ("feasible", "active", "converged", "rounds"))
+    out["max_abs_du"] = float(np.max(np.abs(compacted.u - masked.u)))
+    out["mean_rounds"] = float(np.mean(results[out["default_path"]].rounds))
+    for path, t in _timed_together(calls, repeats=repeats).items():
+        out[f"{path}_solves_per_s"] = n / t
+    return out
 
 
 CBFPY_BACKENDS = ("qpax", "elastiqp")
