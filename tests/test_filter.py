@@ -86,6 +86,9 @@ def test_half_plane_and_cone_paths_agree():
     half = run_batch(batch)
     cone = jax.tree.map(np.asarray, batched_filter(*filter_args(batch)))
     np.testing.assert_array_equal(half.feasible, cone.feasible)
+    # (degenerate rows can keep a min-max working set from concluding in 16 rounds: measured
+    # 1 of the 2000 here, the cone path's working sets of 4 rows 3)
+    assert half.converged.mean() >= 0.999
     ok = half.feasible & half.converged & cone.converged
     np.testing.assert_allclose(half.u[ok], cone.u[ok], rtol=0, atol=1e-9)
 

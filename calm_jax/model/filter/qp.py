@@ -81,6 +81,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from calm_jax.core import tree
 from calm_jax.core.lanes import while_live
 from calm_jax.core.math import INT_OF_WIDTH, norm2, ordered_bits, safe_norm, safe_sqrt
 
@@ -98,6 +99,10 @@ MINMAX_ROWS = 4
 """Fewest rows in a min-max working set (else the QP's ``k``): at most three pieces are active
 at the min-max point, and a fourth row makes room for an incoming one (fewer rows would need
 more rounds; docs/design.md, "Performance choices")."""
+MINMAX_LINE_ROWS = 6
+"""The same for half-plane rows, whose min-max candidates are cheap (84 line crossings at 6
+rows, :func:`_minmax_line_candidates`; the cone's are 89 at 4): on the 2000 random half-plane
+instances of tests/test_filter.py, 4 rows left 4 unconverged after 16 rounds, 6 rows none."""
 NORM_BOUNDS = ("exact", "conservative")
 
 _SQRT2 = math.sqrt(2.0)
@@ -610,6 +615,39 @@ def _minmax_candidates(m, box):
     return cands
 
 
+def _minmax_line_candidates(m, box):
+    """Candidates for ``min_u max_k f_k(u)`` over the box on half-plane rows ``m = (gx, gy, c,
+    b)`` (``b = 0``, each ``(k,)``, one common scale: every ``f_k = c_k - G_k . u`` is linear);
+    -> ``[(cx, cy)]``.
+
+    The epigraph is then a linear program in ``(u, t)``, minimised at a vertex: three active
+    pieces among the graphs ``t = f_k`` and the box faces. Each vertex is the crossing of two
+    lines in ``u``: two faces (a corner), a face with an equality line ``f_i = f_j``, i.e.
+    ``(G_i - G_j) . u = c_i - c_j``, or two equality lines sharing a row (three rows equal);
+    one 2x2 formula gives them all (``4 + 4 C(k, 2) + C(k, 3)`` crossings, 32 at ``k = 4``,
+    where :func:`_minmax_candidates` has 89)."""
+    gx, gy, c, _ = m
+    k = c.shape[0]
+    pairs = list(itertools.combinations(range(k), 2))
+    i, j = (np.array([p[n] for p in pairs], np.int32).reshape(-1) for n in (0, 1))
+    (lo_x, lo_y), (hi_x, hi_y) = box.lo, box.hi
+    dtype = c.dtype
+    # lines a . u = d: the faces u_0 = hi_0, lo_0 and u_1 = hi_1, lo_1, then each f_i = f_j
+    ax = jnp.concatenate([jnp.asarray([1.0, 1.0, 0.0, 0.0], dtype), gx[i] - gx[j]])
+    ay = jnp.concatenate([jnp.asarray([0.0, 0.0, 1.0, 1.0], dtype), gy[i] - gy[j]])
+    d = jnp.concatenate([jnp.stack([hi_x, lo_x, hi_y, lo_y]), c[i] - c[j]])
+    line = {p: 4 + n for n, p in enumerate(pairs)}
+    crossings = ([(0, 2), (0, 3), (1, 2), (1, 3)]
+                 + [(f, 4 + n) for f in range(4) for n in range(len(pairs))]
+                 + [(line[(p, q)], line[(p, r)])
+                    for p, q, r in itertools.combinations(range(k), 3)])
+    a, b = (np.array([x[n] for x in crossings], np.int32) for n in (0, 1))
+    det = ax[a] * ay[b] - ay[a] * ax[b]
+    ok = det != 0
+    return [(_safe_div(d[a] * ay[b] - ay[a] * d[b], det, ok),
+             _safe_div(ax[a] * d[b] - d[a] * ax[b], det, ok))]
+
+
 def _take_candidate(cx, cy, index):
     """``(cx[index], cy[index])`` of flat candidate arrays by one-hot sums -> ``(2,)``."""
     hot = jnp.arange(cx.shape[0]) == index
@@ -668,16 +706,26 @@ def _swap_key(hot, badness, violated, n_keep):
         badness.dtype)
 
 
-def _rounds(solve, first, args, init, max_rounds, k):
+def _rounds(solve, first, args, init, max_rounds, k, loop=True):
     """``solve(args, state, W)`` on the working set of the ``k`` rows that rank highest by
     ``first(args, init)`` ``(K,)``, then by each round's ``key``, while not done. (One
     :func:`_top` per round serves both rankings.) Under ``vmap`` each round (the first working
     set's choice included) runs on the instances still in the loop only
-    (:func:`calm_jax.core.lanes.while_live`), and not at all when every instance starts done."""
+    (:func:`calm_jax.core.lanes.while_live`), and not at all when every instance starts done.
+    ``loop=False`` (static; only where the working set holds every row, ``k = K``, so the first
+    round solves the whole problem and concludes) runs that round once with no loop, on every
+    instance, its result kept where the instance was not done: for rounds cheap enough that
+    every instance can pay one (half-planes), this saves the loop's compaction."""
     def round_(a, s):
         return solve(a, s, _top(jnp.where(s.rounds == 0, first(a, s), s.key), k))
 
-    return while_live(lambda s: ~s.done & (s.rounds < max_rounds), round_, args, init)
+    def live(s):
+        return ~s.done & (s.rounds < max_rounds)
+
+    if not loop:
+        assert k == init.key.shape[0], "one round is exact only on every row"
+        return tree.where(live(init), round_(args, init), init)
+    return while_live(live, round_, args, init)
 
 
 def _qp_phase(rows, faces, u_nom, box, k, box_ok, rtol, projection_steps, max_rounds,
@@ -727,7 +775,9 @@ def _qp_phase(rows, faces, u_nom, box, k, box_ok, rtol, projection_steps, max_ro
     init = _Round(jnp.zeros((k,), jnp.int32), zero, zero, jnp.zeros((), u_nom.dtype),
                   box.clip(u_nom), jnp.zeros((), u_nom.dtype), jnp.zeros((K,), u_nom.dtype),
                   box_ok, box_ok, zero, zero)
-    return _rounds(solve, first, (rows, faces, u_nom, box), init, max_rounds, k)
+    # (half-plane rounds are cheap: with every row in the working set, one round, no loop)
+    return _rounds(solve, first, (rows, faces, u_nom, box), init, max_rounds, k,
+                   loop=not (half_planes and k == K))
 
 
 def _qp_winner(qp: _Round, rows, faces, u_nom, box, half_planes):
@@ -756,11 +806,12 @@ def _qp_winner(qp: _Round, rows, faces, u_nom, box, half_planes):
     return point(qp, rows, faces, u_nom, box)
 
 
-def _minmax_phase(rows, u0, box, k, skip, rtol, max_rounds):
+def _minmax_phase(rows, u0, box, k, skip, rtol, max_rounds, half_planes):
     """``min_u max_k`` raw violation over ``box`` (:class:`_Box`) on stop-gradient ``rows``
     (K) on working sets of ``k`` rows, the first the rows most violated at the point ``u0`` ->
     :class:`_Round` (``certified``: the minimiser for all rows). ``skip``: nothing to do (the
-    QP phase was certified).
+    QP phase was certified). ``half_planes`` (static): every row has ``b = 0``; the candidates
+    are then :func:`_minmax_line_candidates`, else :func:`_minmax_candidates`.
 
     A constant row (G = 0, b = 0) only floors the worst violation: any minimiser of the other
     rows' worst violation minimises it too. The phase sees it as a copy of the row most
@@ -784,8 +835,8 @@ def _minmax_phase(rows, u0, box, k, skip, rtol, max_rounds):
         f_u = jnp.zeros((2,), rows.c.dtype)  # (the QP cost does not enter the min-max ranks)
         rw = _take_rows(rows, W)
         common = rw.scale / jnp.max(rw.scale)
-        groups = _minmax_candidates((rw.gx * common, rw.gy * common, rw.c * common,
-                                     rw.b * common), box)
+        candidates = _minmax_line_candidates if half_planes else _minmax_candidates
+        groups = candidates((rw.gx * common, rw.gy * common, rw.c * common, rw.b * common), box)
         # one flat array: one evaluation to trace and compile (this phase runs rarely)
         # (as one complex array: XLA on CPU computes both coordinates in one pass, where two
         # real arrays would each recompute the candidates' shared intermediates)
@@ -936,8 +987,9 @@ def safety_filter(
     box_ok = jnp.all(slack0 >= 0)  # clip(u_nom) minimises over the box: then it is the optimum
     qp = _qp_phase(f_rows, f_faces, f_u, f_box, k, box_ok, rtol, projection_steps, max_rounds,
                    half_planes)
-    mm = _minmax_phase(f_rows, qp.u, f_box, min(n_rows, max(k, MINMAX_ROWS)), qp.certified,
-                       rtol, max_rounds)
+    k_minmax = max(k, MINMAX_LINE_ROWS if half_planes else MINMAX_ROWS)
+    mm = _minmax_phase(f_rows, qp.u, f_box, min(n_rows, k_minmax), qp.certified, rtol,
+                       max_rounds, half_planes)
 
     u_qp = _qp_winner(qp, rows, faces, u_nom, box, half_planes)
     u = jnp.where(box_ok, box.clip(u_nom), jnp.where(qp.certified, u_qp, mm.u))
