@@ -63,7 +63,9 @@ working set with the same relaxation argument. Its epigraph is convex in ``(u, t
 minimiser has at most three active pieces among rows, box faces and the apex, and the
 candidates are closed forms too: the box corners ``(lo_0 or hi_0, lo_1 or hi_1)``, ``u = 0``,
 one row's minimum along each box face, two rows equal on a face, two rows equal where their
-gradients balance (a quadratic in the weight), and three rows equal.
+gradients balance (a quadratic in the weight), and three rows equal. On half-plane rows the
+epigraph is a linear program, and its candidates are the crossings of two lines among the box
+faces and the rows' equal-violation lines (:func:`_minmax_line_candidates`).
 
 Derivatives (``jax.grad`` through the result) are those of the winning closed form (for a
 projection, the implicit-function derivative of its multiplier); the working-set rounds run on
@@ -102,7 +104,8 @@ more rounds; docs/design.md, "Performance choices")."""
 MINMAX_LINE_ROWS = 6
 """The same for half-plane rows, whose min-max candidates are cheap (84 line crossings at 6
 rows, :func:`_minmax_line_candidates`; the cone's are 89 at 4): on the 2000 random half-plane
-instances of tests/test_filter.py, 4 rows left 4 unconverged after 16 rounds, 6 rows none."""
+instances of tests/test_filter.py, 4 rows left 4 unconverged after 16 rounds, 6 rows 1 (8
+rows none, at twice the candidates and a slower bench)."""
 NORM_BOUNDS = ("exact", "conservative")
 
 _SQRT2 = math.sqrt(2.0)
