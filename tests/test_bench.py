@@ -91,6 +91,7 @@ def test_cbfpy_comparison_agrees():
     pytest.importorskip("cbfpy")
     with jax.numpy_rank_promotion("allow"):  # qpax relies on implicit rank promotion
         row = bench.bench_cbfpy(batch=64, repeats=1)
+    assert row["cone_max_abs_diff"] <= 1e-5 and row["calm_jax_cone_solves_per_s"] > 0
     for backend in bench.CBFPY_BACKENDS:  # (cbfpy's solver_tol is 1e-3)
         if f"cbfpy_{backend}_error" not in row:
             assert row[f"cbfpy_{backend}_compared"] > 0

@@ -35,6 +35,7 @@ from helpers.filter_problems import (  # noqa: E402
     filter_args,
     filter_small,
     filter_small_conservative,
+    half_planes,
     live_rows,
     magnitude,
     padded,
@@ -83,6 +84,7 @@ def test_half_plane_and_cone_paths_agree():
     rng = np.random.default_rng(0)  # test_half_planes_match_quadprog's instances
     instances = [random_instance(rng, cone=False) for _ in range(N_INSTANCES)]
     batch = stack_instances(instances)
+    assert half_planes(batch)
     half = run_batch(batch)
     cone = jax.tree.map(np.asarray, batched_filter(*filter_args(batch)))
     np.testing.assert_array_equal(half.feasible, cone.feasible)

@@ -153,7 +153,8 @@ def _compare_line(k: int, batch: int, crow: dict) -> str:
     """One K's comparison with cbfpy: our rate, and each backend's with its speedup and its
     largest input difference from ours (or why it failed)."""
     line = [f"K = {k}, b = 0, batch {batch}: calm_jax "
-            f"{crow['calm_jax_solves_per_s'] / 1e6:.3f} M solves/s"]
+            f"{crow['calm_jax_solves_per_s'] / 1e6:.3f} M solves/s (cone path "
+            f"{crow['calm_jax_cone_solves_per_s'] / 1e6:.3f} M)"]
     for backend in bench.CBFPY_BACKENDS:
         if f"speedup_vs_{backend}" in crow:
             line.append(f"cbfpy+{backend} {crow[f'cbfpy_{backend}_solves_per_s'] / 1e6:.4f}"

@@ -296,7 +296,8 @@ CBFPY_BACKENDS = ("qpax", "elastiqp")
 def bench_cbfpy(batch: int, repeats: int, k: int = 2) -> dict | None:
     """The same half-plane filter (K rows ``G u >= -h(z)``, box ``|u_i| <= 1``, b = 0) solved
     by cbfpy (a registry JAX CBF library) with each of its QP backends (qpax; elastiqp, its
-    fastest) and by ours, in one run, on the same ``batch`` states; None if cbfpy is not
+    fastest) and by ours, in one run, on the same ``batch`` states (ours as half-planes, ``b``
+    None, and, as ``calm_jax_cone_*``, with ``b = 0`` given: the cone path); None if cbfpy is not
     installed (``pip install cbfpy 'elastiqp[jax]'``)."""
     try:
         from cbfpy import CBF, CBFConfig
@@ -327,9 +328,12 @@ def bench_cbfpy(batch: int, repeats: int, k: int = 2) -> dict | None:
         return jax.jit(per_device(jax.vmap(fn), batch, (True, True)))
 
     ours = split(lambda z, u: safety_filter(u, Gj, -(Gj @ z + offj), 1.0))
+    # (the same rows with b = 0 given: the cone path, the rollout's, for comparison)
+    cone = split(lambda z, u: safety_filter(u, Gj, -(Gj @ z + offj), 1.0, jnp.zeros_like(offj)))
     res = ours(z, u_nom)
-    out = {"K": k, "batch": batch}
-    solvers = {"calm_jax": lambda a, b: ours(a, b).u}
+    out = {"K": k, "batch": batch,
+           "cone_max_abs_diff": float(jnp.max(jnp.abs(cone(z, u_nom).u - res.u)))}
+    solvers = {"calm_jax": lambda a, b: ours(a, b).u, "calm_jax_cone": lambda a, b: cone(a, b).u}
     for backend in CBFPY_BACKENDS:
         try:
             theirs = split(CBF.from_config(_Config(backend)).safety_filter)
@@ -346,6 +350,7 @@ def bench_cbfpy(batch: int, repeats: int, k: int = 2) -> dict | None:
     seconds = _timed_together(solvers, z, u_nom, repeats=repeats)
     t_ours = seconds.pop("calm_jax")
     out["calm_jax_solves_per_s"] = batch / t_ours
+    out["calm_jax_cone_solves_per_s"] = batch / seconds.pop("calm_jax_cone")
     for backend, t in seconds.items():
         out[f"cbfpy_{backend}_solves_per_s"] = batch / t
         out[f"speedup_vs_{backend}"] = t / t_ours

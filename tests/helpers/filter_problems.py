@@ -225,10 +225,11 @@ batched_half_planes_all_rows = jax.jit(jax.vmap(
 
 
 def half_planes(batch):
-    """Whether every row of ``batch`` has ``b = 0``: :func:`run_batch` and :func:`run_all_rows`
-    then pass ``b = None``, the filter's half-plane path (the cone path solves the same
-    problems; tests/test_filter.py's ``test_half_plane_and_cone_paths_agree`` compares them)."""
-    return not np.any(batch["b"])
+    """Whether every live row of ``batch`` has ``b = 0`` (masked rows hold garbage):
+    :func:`run_batch` and :func:`run_all_rows` then pass ``b = None``, the filter's half-plane
+    path (the cone path solves the same problems; tests/test_filter.py's
+    ``test_half_plane_and_cone_paths_agree`` compares them)."""
+    return not np.any(np.where(batch["mask"], batch["b"], 0.0))
 filter_small = jax.jit(filter_one)
 """The filter on one instance (a K_SMALL-row one in every test: one compile per dtype and box
 form)."""
