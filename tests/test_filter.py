@@ -80,7 +80,8 @@ def test_half_plane_and_cone_paths_agree():
     instances) and the cone path (the same rows, ``b = 0`` given) return the same flags and
     optimum (1e-9 in float64); in float32 the half-plane optimum is within 1e-5 of quadprog's;
     and on the generic instances of the finite-difference test both paths have the same
-    gradients. (Three compiles of their own, about 20 s.)"""
+    gradients. (About 30 s in the suite: three compiles of its own and the first of the cone
+    program at K_MAX rows.)"""
     rng = np.random.default_rng(0)  # test_half_planes_match_quadprog's instances
     instances = [random_instance(rng, cone=False) for _ in range(N_INSTANCES)]
     batch = stack_instances(instances)
