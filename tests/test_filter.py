@@ -118,6 +118,22 @@ def test_half_plane_and_cone_paths_agree():
                                    atol=1e-9)
 
 
+def test_two_half_planes_in_one_round_match_the_references():
+    """At K = 2 half-plane rows (at most the working set) both phases run one round with no
+    loop: the optimum is quadprog's, the flags agree, and infeasible instances get the exact
+    least-violating input. (One loop-free compile, about 5 s.)"""
+    rng = np.random.default_rng(21)
+    instances = [random_instance(rng, cone=False, k_max=2) for _ in range(1000)]
+    out = run_batch(stack_instances(instances))
+    _, worst_du, worst_slack, n_compared, _, disagree = compare_with_reference(
+        instances, out, *references(cone=False))
+    n_infeasible, minmax_gap = check_least_violating(instances, out)
+    assert out.converged.all() and out.rounds.max() <= 2  # (one round per phase)
+    assert n_compared > 300 and n_infeasible > 40  # (about 6 % infeasible)
+    assert worst_du <= 1e-9 and worst_slack >= -1e-9 and not disagree
+    assert minmax_gap <= 1e-9
+
+
 def test_cones_match_clarabel():
     rng = np.random.default_rng(1)
     instances = [random_instance(rng, cone=True) for _ in range(N_INSTANCES)]

@@ -106,6 +106,11 @@ MINMAX_LINE_ROWS = 6
 rows, :func:`_minmax_line_candidates`; the cone's are 89 at 4): on the 2000 random half-plane
 instances of tests/test_filter.py, 4 rows left 4 unconverged after 16 rounds, 6 rows 1 (8
 rows none, at twice the candidates and a slower bench)."""
+MINMAX_ONE_ROUND_ROWS = 2
+"""Most rows at which a half-plane min-max phase whose working set holds every row runs one
+round with no loop, paid by every instance (8 line crossings at 2 rows), instead of the
+compacted loop paid by the infeasible ones: the filter alone at batch 1024 ran 1.1-1.5x faster
+so at 2 rows, the same at 3, and 1.3-3x slower at 4 and 6."""
 NORM_BOUNDS = ("exact", "conservative")
 
 _SQRT2 = math.sqrt(2.0)
@@ -864,7 +869,10 @@ def _minmax_phase(rows, u0, box, k, skip, rtol, max_rounds, half_planes):
     init = _Round(jnp.zeros((k,), jnp.int32), zero, zero, jnp.zeros((), u0.dtype), u0,
                   jnp.asarray(jnp.inf, u0.dtype), jnp.zeros((K,), u0.dtype), skip, skip, zero,
                   zero)
-    return _rounds(solve, first, (rows, box), init, max_rounds, k)
+    # (with every row in the working set, one half-plane round and no loop where that round
+    # is cheap for every instance to pay)
+    return _rounds(solve, first, (rows, box), init, max_rounds, k,
+                   loop=not (half_planes and k == K <= MINMAX_ONE_ROUND_ROWS))
 
 
 def _as_box(box, dtype):
