@@ -102,15 +102,13 @@ MINMAX_ROWS = 4
 at the min-max point, and a fourth row makes room for an incoming one (fewer rows would need
 more rounds; docs/design.md, "Performance choices")."""
 MINMAX_LINE_ROWS = 6
-"""The same for half-plane rows, whose min-max candidates are cheap (84 line crossings at 6
-rows, :func:`_minmax_line_candidates`; the cone's are 89 at 4): on the 2000 random half-plane
-instances of tests/test_filter.py, 4 rows left 4 unconverged after 16 rounds, 6 rows 1 (8
-rows none, at twice the candidates and a slower bench)."""
+"""The same for half-plane rows, whose min-max candidates are cheap (``4 + 4 C(k, 2) + C(k,
+3)`` line crossings, :func:`_minmax_line_candidates`): larger working sets conclude in fewer
+rounds on degenerate rows (docs/design.md, "Performance choices")."""
 MINMAX_ONE_ROUND_ROWS = 2
 """Most rows at which a half-plane min-max phase whose working set holds every row runs one
-round with no loop, paid by every instance (8 line crossings at 2 rows), instead of the
-compacted loop paid by the infeasible ones: the filter alone at batch 1024 ran 1.1-1.5x faster
-so at 2 rows, the same at 3, and 1.3-3x slower at 4 and 6."""
+round with no loop, paid by every instance, instead of the compacted loop paid by the
+infeasible ones (docs/design.md, "Performance choices")."""
 NORM_BOUNDS = ("exact", "conservative")
 
 _SQRT2 = math.sqrt(2.0)
