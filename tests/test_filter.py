@@ -36,6 +36,7 @@ from helpers.filter_problems import (  # noqa: E402
     filter_small,
     filter_small_conservative,
     half_planes,
+    half_planes_small,
     live_rows,
     magnitude,
     padded,
@@ -158,6 +159,14 @@ def test_cones_match_clarabel():
 @given(extreme_instance())
 def test_finite_and_truthful_for_extreme_inputs(inst):
     check_contract(filter_small(*filter_args(inst)), inst, rtol=1e-10)
+
+
+@settings(max_examples=100, deadline=None)
+@given(extreme_instance())
+def test_half_plane_path_finite_and_truthful_for_extreme_inputs(inst):
+    """The half-plane path (``b = None``) on the same extreme values. (One compile, about 3 s.)"""
+    inst = dict(inst, b=np.zeros_like(inst["b"]))
+    check_contract(half_planes_small(*filter_args(inst)), inst, rtol=1e-10)
 
 
 @settings(max_examples=80, deadline=None)

@@ -216,6 +216,8 @@ batched_filter = jax.jit(jax.vmap(filter_one))
 batched_filter_all_rows = jax.jit(jax.vmap(
     lambda u_nom, G, c, b, mask, v: safety_filter(u_nom, G, c, v, b, mask=mask, working_set=None)))
 """The filter with all rows in one round (working_set=None) on a batch."""
+half_planes_small = jax.jit(half_planes_one)
+""":func:`half_planes_one` on one K_SMALL-row instance."""
 batched_half_planes = jax.jit(jax.vmap(half_planes_one))
 """:func:`half_planes_one` on a batch."""
 batched_half_planes_all_rows = jax.jit(jax.vmap(
