@@ -13,8 +13,10 @@ device's block of the batch (:func:`_grouped`), so a batch split over devices st
 That is the CPU's path. On an accelerator (GPU, TPU) the batched loop is the plain masked one
 (:func:`_masked`): it runs every lane of a round at once, where chunks of :data:`CHUNK` lanes
 would serialise a round into one launch per chunk. Both paths give every lane the same
-iterations, so their results are identical (tests/test_lanes.py); :func:`batched_path` says
-which one a trace takes, and :func:`use_path` sets it (the bench times both).
+iterations (tests/test_lanes.py); a floating-point body compiled in the two programs may
+still round differently, since XLA fuses, and so contracts into multiply-adds, each program
+its own way. :func:`batched_path` says which path a trace takes, and :func:`use_path` sets it
+(``calm-jax-bench --lanes`` times both and compares the filter's results).
 
 Derivatives: the loop carries none (custom_vmap has no reverse mode); give it stop-gradient
 inputs and use its outputs as constants, as the filter does.
@@ -27,6 +29,8 @@ import contextlib
 import jax
 import jax.numpy as jnp
 from jax.custom_batching import custom_vmap
+
+from calm_jax.core import tree
 
 CHUNK = 128
 """Lanes per chunk of the compacted body: small enough that a few live lanes cost little,
@@ -91,10 +95,7 @@ def _masked(live, body, args, s, n):
     v_live, v_body = jax.vmap(live), jax.vmap(body)
 
     def iteration(s):
-        on = v_live(s)
-        new = v_body(args, s)
-        return jax.tree.map(lambda x, y: jnp.where(on.reshape(on.shape + (1,) * (x.ndim - 1)),
-                                                   y, x), s, new)
+        return tree.where(v_live(s), v_body(args, s), s)
 
     return jax.lax.while_loop(lambda s: jnp.any(v_live(s)), iteration, s)
 
