@@ -38,10 +38,10 @@ from calm_jax.run import runtime  # noqa: E402
 runtime.enable_compilation_cache(os.environ["CALM_JAX_CACHE"])
 
 
-COSTLIEST_FIRST = ("test_rollout.py", "test_diff.py", "test_bench.py", "test_filter.py",
-                   "test_env.py", "test_resume.py", "test_hydra.py", "test_guarantee.py",
-                   "test_filter_box.py", "test_docs.py", "test_sweepers.py", "test_study.py",
-                   "test_sharding.py", "test_fuzz_config.py", "test_certificate.py")
+COSTLIEST_FIRST = ("test_filter.py", "test_rollout.py", "test_resume.py", "test_hydra.py",
+                   "test_filter_box.py", "test_sweepers.py", "test_diff.py", "test_sharding.py",
+                   "test_env.py", "test_docs.py", "test_study.py", "test_guarantee.py",
+                   "test_fuzz_config.py", "test_bench.py", "test_certificate.py")
 """Test files by their cost, costliest first (from the durations of a full run); the others
 follow in collection order."""
 

@@ -17,6 +17,7 @@ PADDED_K, FILTER_BATCH = bench.PAD_BASE + 22, 1024
 their four compiled programs (K = PAD_BASE and PADDED_K, b = 0 and b > 0)."""
 
 
+@pytest.mark.slow  # (about 50 s: a cold rollout compile and six filter programs; CI runs it)
 def test_bench_writes_json(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # main() may extend it
     out = tmp_path / "bench.json"
@@ -98,6 +99,7 @@ def test_cbfpy_comparison_agrees():
             assert row[f"cbfpy_{backend}_max_abs_diff"] < 0.05
 
 
+@pytest.mark.slow  # (with test_bench_writes_json: it shares that test's four filter programs)
 def test_padded_instances_are_the_same_problems():
     """The padded rows (the bench's cost per row at a fixed difficulty) never enter the
     solution: the same input and flags as on the base instances, with b = 0 and b > 0, and

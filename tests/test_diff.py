@@ -1,6 +1,7 @@
 """Gradients through the rollout: central finite differences (float64) and finiteness. One
-compile of the differentiated rollout per dynamics (the robot variants share it): about 60 s
-on one core."""
+compile of the differentiated rollout per dynamics (the robot variants share it): the single
+integrator's about 35 s in the default run; the unicycle's and the double integrator's are
+``slow`` (about 50 s each; CI runs them)."""
 
 import jax
 import numpy as np
@@ -14,11 +15,14 @@ from calm_jax.core.sharding import stack_params
 from calm_jax.run import engine
 from calm_jax.sim import diff
 
+SLOW = pytest.mark.slow  # (each about 50 s: the unicycle's and the double integrator's own
+# differentiated rollouts; run by CI with -m slow)
 
-@pytest.fixture(scope="module", params=[("r0", "single_integrator"), ("r1", "single_integrator"),
-                                        ("r2", "single_integrator"), ("r2", "unicycle"),
-                                        ("r1", "double_integrator")],
-                ids=lambda p: "-".join(p))
+
+@pytest.fixture(scope="module", params=[
+    ("r0", "single_integrator"), ("r1", "single_integrator"), ("r2", "single_integrator"),
+    pytest.param(("r2", "unicycle"), marks=SLOW),
+    pytest.param(("r1", "double_integrator"), marks=SLOW)], ids=lambda p: "-".join(p))
 def problem(request):
     """A short rollout next to the first opening, where the filter is active (the double
     integrator starts further back: its margin holds it off farther, and at [2.6, 0.3] it is

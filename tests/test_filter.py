@@ -1,7 +1,7 @@
 """Safety filter vs independent solvers (quadprog QP, clarabel SOCP) and its invariants. The
 instances, reference solvers, checks and jitted filters are tests/helpers/filter_problems.py's
-(shared with tests/test_filter_box.py). Costs about 3 min alone (measured on a busy 2-core
-machine), most of it compiles."""
+(shared with tests/test_filter_box.py). Costs about 2 min by default on 2 cores, most of it
+compiles; the two path-agreement checks (~65 s) are ``slow`` (CI runs them)."""
 
 import functools
 import math
@@ -76,6 +76,7 @@ def test_half_planes_match_quadprog():
     assert not disagree
 
 
+@pytest.mark.slow  # (about 36 s: three compiles of its own; CI runs -m slow)
 def test_half_plane_and_cone_paths_agree():
     """The half-plane path (``b = None``: rounds along the rows' lines; run_batch's for these
     instances) and the cone path (the same rows, ``b = 0`` given) return the same flags and
@@ -221,6 +222,7 @@ def test_masked_rows_are_inert():
             assert abs(cost - cost_dropped) <= 1e-9
 
 
+@pytest.mark.slow  # (about 29 s: K_ALL rows, pruned and all at once; CI runs -m slow)
 def test_working_set_matches_all_rows():
     """The rollout's working set on K_MAX rows (K live obstacle rows, masked garbage after:
     it must not be picked by the pruning either) gives the optimum and the flags of all the

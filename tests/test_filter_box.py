@@ -135,6 +135,7 @@ def test_clustered_instances_match_references(cone):
     assert _check_all_rows(instances, out, cone) > 50
 
 
+@pytest.mark.slow  # (about 27 s: the gradients in a box; CI runs -m slow)
 def test_scalar_box_equals_its_array():
     """A half-width v and the array [[-v, -v], [v, v]] give bit-identical results (float64,
     batched; float32, one at a time) and gradients equal to rounding (float64: the derivative

@@ -5,9 +5,10 @@ No discretisation tolerance is needed: h_k(p) = ||p - c_k|| - R_k is convex, so
 h(x + dt u) >= h(x) + dt grad h(x).u >= (1 - gamma dt) h(x) >= 0 whenever the true state
 satisfies the CBF condition (gamma dt = 0.02 < 1).
 
-Cost (2 cores, otherwise idle): about 33 s: the certified-runs property test ~20 s (3 examples of
-25 runs, one rollout compile, the 13 worlds' tables built once), the small study ~12 s; the
-2100-rollout study is ``slow`` (excluded by default)."""
+Cost (2 cores, otherwise idle): the small study about 19 s in the default run; the
+certified-runs property test (about 30 s: 3 examples of 25 runs, one rollout compile, the 13
+worlds' tables built once) and the 2100-rollout study are ``slow`` (excluded by default, run
+by CI)."""
 
 import dataclasses
 import functools
@@ -101,6 +102,7 @@ def _valid_config(draw):
     return schema.replace(schema.Config(), **changes)
 
 
+@pytest.mark.slow  # (about 30 s: its own compile; the small study above stays in the default run)
 @settings(max_examples=3, deadline=None, derandomize=True,
           phases=(Phase.explicit, Phase.reuse, Phase.generate))  # (no shrinking: each
 # example is a batch of rollouts; a failure prints the offending runs' metrics instead)

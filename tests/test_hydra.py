@@ -219,6 +219,7 @@ def test_basic_launcher_gives_identical_metrics(run_app, capsys, tmp_path, refer
     assert _metrics(d, 6) == _metrics(reference_sweep[0], 6)  # bit-identical floats
 
 
+@pytest.mark.slow  # (about 17 s: an in-process sweep; CI runs -m slow)
 def test_mlflow_callback_logs_each_job_and_mlflow_reads_them_back(run_app, capsys, tmp_path):
     """``hydra/callbacks=mlflow``: a 6-job sweep is 6 MLflow runs in the local store, each with
     the job's config as params, its metrics.json figures as metrics and the file as an

@@ -8,8 +8,9 @@ sweeps that are killed (SIGKILL) and interrupted (SIGINT), the edited copy of th
 ``rerun=true`` (the reference's program, loaded from the session's XLA cache); the other reruns
 run in this process as the console script runs them (tests/helpers/sweeps.py).
 
-Cost (2 cores, otherwise idle): about 75 s: the reference sweep ~18 s (where no other file ran
-it first), the interrupted sweep ~25 s (three sweeps), the others ~7-13 s each.
+Cost (2 cores): about 40 s by default: the reference sweep ~25 s (where no other file ran it
+first) and the in-process rerun ~11 s; the interrupted sweep (~35 s, three sweeps), rerun=true
+(~20 s) and the edited copy (~15 s) are ``slow`` (CI runs them).
 """
 
 import csv
@@ -110,6 +111,7 @@ def test_rerun_skips_complete_jobs_and_recomputes_the_others(reference, tmp_path
         assert r["robot"] == reference[1][i]["robot"]
 
 
+@pytest.mark.slow  # (about 20 s: rerun=true by the console script; CI runs -m slow)
 @pytest.mark.subprocess  # (the reference sweep, and rerun=true by the console script)
 def test_complete_sweep_is_skipped_and_rerun_true_recomputes_everything(reference, tmp_path,
                                                                         run_app, capsys):
@@ -133,6 +135,7 @@ def test_complete_sweep_is_skipped_and_rerun_true_recomputes_everything(referenc
     assert _metrics(d) == reference[1]
 
 
+@pytest.mark.slow  # (about 15 s: the sweep by an edited copy of the code; CI runs -m slow)
 @pytest.mark.subprocess
 def test_a_code_change_recomputes_complete_jobs(reference, tmp_path):
     """The marker records the code's identity: the same sweep run by an edited copy of
@@ -227,6 +230,7 @@ def _interrupt_once(d: Path, log: Path, sig: int, trigger) -> tuple[str, bool]:
     return log.read_text(), sent and rc != 0
 
 
+@pytest.mark.slow  # (about 35 s: three sweeps, two of them killed processes; CI runs -m slow)
 @pytest.mark.subprocess
 def test_interrupted_sweep_resumes_to_the_same_results(reference, tmp_path, run_app, capsys):
     """kill -9 as soon as the first metrics.json lands; rerun, Ctrl-C (SIGINT) as soon as

@@ -60,6 +60,7 @@ def test_one_compilation_for_equal_shapes(scenarios):
     assert TRACES["batch_rollout"] == before
 
 
+@pytest.mark.slow  # (about 40 s: the alone and 16-run programs; CI runs -m slow)
 def test_metrics_are_bit_identical_alone_and_in_a_batch_of_16():
     """A run's metrics do not depend on its batch: alone (padded to the smallest chunk), or
     among 15 others of other robots, seeds and horizons (one program for every horizon; the
@@ -103,6 +104,7 @@ def test_gap_world_paper_result(gap_e1):
     assert 1 - c["r2"] / c["r0"] >= 0.5
 
 
+@pytest.mark.slow  # (about 15 s: the tiled full-horizon scan; CI runs -m slow)
 def test_early_exit_and_tiling_match_the_full_horizon_scan():
     """Stopping once every run is done changes no metric (a done run's state is frozen), nor
     does running the batch tile by tile: the early-exit loop on the whole batch (the program
@@ -139,6 +141,7 @@ def test_frame_steps_decimate_to_the_alive_steps():
     assert list(frame_steps(np.ones(5, bool))) == [0, 1, 2, 3, 4]
 
 
+@pytest.mark.slow  # (about 25 s: the recording rollout and the GIF; CI runs -m slow)
 def test_sim_animate_writes_a_gif_per_seed(run_app, tmp_path):
     """calm-jax robot=r2 seeds=2 sim.animate=true sim.animate_seeds=1 (the app in-process): a
     GIF for the animated seed only, a frame per step of the 0.2 s run, and no records.npz

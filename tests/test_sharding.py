@@ -6,8 +6,8 @@ Four host devices need a fresh Python (XLA_FLAGS is read when JAX starts): one, 
 tests that need it (tests/helpers/sharded_runs.py); the one-device reference runs in this
 process (the CPU, one device, x64 on; a fresh Python otherwise).
 
-Cost (2 cores, otherwise idle): about 28 s: the 4-device process ~15 s, the one-device runs
-~13 s (a compile of the 512-run batch each).
+Cost (2 cores): about 50 s, all in the ``slow`` tier (CI runs it): the 4-device process
+~30 s, the one-device runs ~20 s (a compile of the 512-run batch each).
 """
 
 import json
@@ -51,6 +51,7 @@ def _one_device() -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow  # (about 50 s with the next: a 4-device and a 1-device process; CI runs -m slow)
 @pytest.mark.subprocess
 def test_four_host_devices_match_one(four_devices):
     one, four = _one_device(), four_devices["runs"]
@@ -81,6 +82,7 @@ def test_enable_host_devices_sets_xla_flags_once(monkeypatch):
         runtime.enable_host_devices()
 
 
+@pytest.mark.slow  # (the 4-device process of the test above; CI runs -m slow)
 @pytest.mark.subprocess
 def test_per_device_runs_each_block_alone(four_devices):
     """sharding.per_device: each device loops over its own block (no collective in the

@@ -1,9 +1,9 @@
 """Objectives for Hydra sweepers, and a real Optuna sweep over the batched launcher.
 
-Cost (2 cores, otherwise idle): about 70 s: the wider-window reuse ~20 s (two compiles), the
-submitit chunks ~18 s (the console script and two chunk processes, each compiling once) after
-the session's reference sweep (~17 s where no other file ran it first), the Optuna sweep ~13 s
-(in this process, one compile), the rest < 1 s.
+Cost (2 cores): about 10 s by default: the Optuna sweep (in this process, one compile), the
+rest < 1 s. The wider-window reuse (~23 s, two compiles) and the submitit chunks (~30 s: the
+console script and two chunk processes, after the session's reference sweep) are ``slow``
+(CI runs them).
 """
 
 import json
@@ -82,6 +82,7 @@ def test_optuna_sweep_runs_each_batch_of_trials_in_one_compilation(tmp_path, run
     assert f"Best value: {min(values)}" in p.stdout
 
 
+@pytest.mark.slow  # (about 23 s: two window programs; CI runs -m slow)
 def test_a_compiled_wider_window_is_reused_with_identical_metrics():
     """A sweeper's next batch may need a smaller active-cell window than one already compiled
     (e.g. a smaller eps): it reuses that program (a wider window only adds masked cells) and
@@ -103,6 +104,7 @@ def test_a_compiled_wider_window_is_reused_with_identical_metrics():
     assert again == own
 
 
+@pytest.mark.slow  # (about 30 s: two submitit processes; CI runs -m slow)
 @pytest.mark.subprocess
 def test_submitit_chunks_give_the_batched_launchers_results(tmp_path, reference_sweep):
     """``hydra/launcher=batched_submitit_local`` with chunk_size=3: the reference sweep's 6
