@@ -42,7 +42,7 @@ COSTLIEST_FIRST = ("test_filter.py", "test_rollout.py", "test_resume.py", "test_
                    "test_filter_box.py", "test_sweepers.py", "test_diff.py", "test_sharding.py",
                    "test_env.py", "test_docs.py", "test_study.py", "test_guarantee.py",
                    "test_fuzz_config.py", "test_bench.py", "test_certificate.py")
-"""Test files by their cost, costliest first (from the durations of a full run); the others
+"""Test files by their cost, costliest first (from the durations of a default-tier run); the others
 follow in collection order."""
 
 

@@ -99,7 +99,7 @@ def test_cbfpy_comparison_agrees():
             assert row[f"cbfpy_{backend}_max_abs_diff"] < 0.05
 
 
-@pytest.mark.slow  # (with test_bench_writes_json: it shares that test's four filter programs)
+@pytest.mark.slow  # (about 7 s after test_bench_writes_json, whose four filter programs it shares)
 def test_padded_instances_are_the_same_problems():
     """The padded rows (the bench's cost per row at a fixed difficulty) never enter the
     solution: the same input and flags as on the base instances, with b = 0 and b > 0, and

@@ -2,8 +2,9 @@
 unicycle's forward speed in ``[v_min, v_max]`` with ``v_min`` 0, negative or positive, a
 double integrator's acceleration box) against the independent solvers of
 tests/helpers/filter_problems.py, which read a box argument as a half-width or as a ``(2, 2)``
-array ``[lo, hi]``. Costs about 100 s alone (measured on a busy 2-core machine), most of it
-compiles; less after tests/test_filter.py in the same process (shared programs)."""
+array ``[lo, hi]``. Costs about 80 s alone by default on 2 cores, most of it
+compiles; less after tests/test_filter.py in the same process (shared programs). The scalar
+box against its array (~40 s, the gradients in a box) is ``slow`` (CI runs it)."""
 
 import jax
 
@@ -135,7 +136,7 @@ def test_clustered_instances_match_references(cone):
     assert _check_all_rows(instances, out, cone) > 50
 
 
-@pytest.mark.slow  # (about 27 s: the gradients in a box; CI runs -m slow)
+@pytest.mark.slow  # (about 40 s: the gradients in a box; CI runs -m slow)
 def test_scalar_box_equals_its_array():
     """A half-width v and the array [[-v, -v], [v, v]] give bit-identical results (float64,
     batched; float32, one at a time) and gradients equal to rounding (float64: the derivative

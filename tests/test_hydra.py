@@ -6,10 +6,11 @@ tests/test_sweepers.py), and two multiruns in this process as the console script
 (tests/helpers/sweeps.py): Hydra's basic launcher (bit-identical to the reference) and a sweep
 with an invalid job. Hydra's integration suite and the plugin scan start fresh Pythons.
 
-Cost (2 cores, otherwise idle): about 65 s: the reference sweep ~16 s (one compile of the
-batched rollout; loaded from the session's XLA cache where another file ran it first), the
-in-process sweeps ~13 s each (one rollout compile each), Hydra's integration suite ~15 s
-(a fresh Python per test), the e2 design ~4 s, the rest ~1 s.
+Cost (2 cores): about 85 s alone by default: the reference sweep (one compile of the batched
+rollout; loaded from the session's XLA cache where another file ran it first), the two
+in-process sweeps (one rollout compile each), Hydra's integration suite (a fresh Python per
+test), the e2 design and the rest ~1 s each. The MLflow callback's in-process sweep (~29 s) is
+``slow`` (CI runs it).
 """
 
 import copy
@@ -219,7 +220,7 @@ def test_basic_launcher_gives_identical_metrics(run_app, capsys, tmp_path, refer
     assert _metrics(d, 6) == _metrics(reference_sweep[0], 6)  # bit-identical floats
 
 
-@pytest.mark.slow  # (about 17 s: an in-process sweep; CI runs -m slow)
+@pytest.mark.slow  # (about 29 s: an in-process sweep and MLflow's store; CI runs -m slow)
 def test_mlflow_callback_logs_each_job_and_mlflow_reads_them_back(run_app, capsys, tmp_path):
     """``hydra/callbacks=mlflow``: a 6-job sweep is 6 MLflow runs in the local store, each with
     the job's config as params, its metrics.json figures as metrics and the file as an

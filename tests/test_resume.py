@@ -9,7 +9,7 @@ sweeps that are killed (SIGKILL) and interrupted (SIGINT), the edited copy of th
 run in this process as the console script runs them (tests/helpers/sweeps.py).
 
 Cost (2 cores): about 40 s by default: the reference sweep ~25 s (where no other file ran it
-first) and the in-process rerun ~11 s; the interrupted sweep (~35 s, three sweeps), rerun=true
+first) and the in-process rerun ~11 s; the interrupted sweep (~35-45 s, three sweeps), rerun=true
 (~20 s) and the edited copy (~15 s) are ``slow`` (CI runs them).
 """
 
@@ -230,7 +230,7 @@ def _interrupt_once(d: Path, log: Path, sig: int, trigger) -> tuple[str, bool]:
     return log.read_text(), sent and rc != 0
 
 
-@pytest.mark.slow  # (about 35 s: three sweeps, two of them killed processes; CI runs -m slow)
+@pytest.mark.slow  # (about 35-45 s: three sweeps, two of them killed processes; CI runs -m slow)
 @pytest.mark.subprocess
 def test_interrupted_sweep_resumes_to_the_same_results(reference, tmp_path, run_app, capsys):
     """kill -9 as soon as the first metrics.json lands; rerun, Ctrl-C (SIGINT) as soon as

@@ -1,7 +1,9 @@
 """The batched rollout: smoke checks for every scenario, determinism across batching, one
 compilation per static shape, and the paper's qualitative Gap-world result. Five compiles of
 the rollout, each for a property that needs its own program (records in two worlds, batches
-of 8 and 16, the tiled full-length scan, the animation's records): about 55 s on one core."""
+of 8 and 16, the tiled full-length scan, the animation's records). By default about 55 s on 2
+cores; the batch of 16 (~40 s), the tiled scan (~15 s) and the animation (~25 s) are ``slow``
+(CI runs them)."""
 
 import math
 

@@ -5,7 +5,7 @@ Its shards resume a killed study and merge from submitit to the same runs.csv.
 
 Cost (2 cores, otherwise idle): about 29 s: the tiny study ~15 s (its one rollout compile, which
 the run_configs comparison, the resume and the submitit merge reuse), the rest ~3 s each or
-less; the 4-process submitit check is marked slow (about 50 s).
+less; the 4-process submitit check is marked slow (about 70 s).
 """
 
 import csv

@@ -1,7 +1,7 @@
 """Objectives for Hydra sweepers, and a real Optuna sweep over the batched launcher.
 
 Cost (2 cores): about 10 s by default: the Optuna sweep (in this process, one compile), the
-rest < 1 s. The wider-window reuse (~23 s, two compiles) and the submitit chunks (~30 s: the
+rest < 1 s. The wider-window reuse (~16-23 s, two compiles) and the submitit chunks (~30 s: the
 console script and two chunk processes, after the session's reference sweep) are ``slow``
 (CI runs them).
 """
@@ -82,7 +82,7 @@ def test_optuna_sweep_runs_each_batch_of_trials_in_one_compilation(tmp_path, run
     assert f"Best value: {min(values)}" in p.stdout
 
 
-@pytest.mark.slow  # (about 23 s: two window programs; CI runs -m slow)
+@pytest.mark.slow  # (about 16-23 s: two window programs; CI runs -m slow)
 def test_a_compiled_wider_window_is_reused_with_identical_metrics():
     """A sweeper's next batch may need a smaller active-cell window than one already compiled
     (e.g. a smaller eps): it reuses that program (a wider window only adds masked cells) and
