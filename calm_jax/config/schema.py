@@ -138,11 +138,11 @@ class DynamicsConf:
     barrier: str | None = checked(  # the CBF (null: the robot's default; validate checks it)
         None, ("cross", "dynamics.name"), "")
     lookahead: float = checked(  # unicycle: look-ahead distance l (tracking, barrier point) [m]
-        0.03, ("above", 0, 10), "must be finite and in (0, 10] m")
+        0.01, ("above", 0, 10), "must be finite and in (0, 10] m")
     v_min_ratio: float = checked(  # unicycle: v >= v_min_ratio * v_max (0: no reversing)
         -0.5, ("closed", -1, 1), "must be finite and in [-1, 1]")
     turn_ratio: float = checked(  # unicycle: |omega| <= turn_ratio * v_max [rad/m]
-        10.0, ("above", 0, 1e3), "must be finite and in (0, 1000] rad/m")
+        30.0, ("above", 0, 1e3), "must be finite and in (0, 1000] rad/m")
     heading_error: float = checked(  # unicycle: the heading sensor's error bound [rad]
         0.05, ("closed", 0, 1), "must be finite and in [0, 1] rad")
     braking: float = checked(  # double integrator: a_b of the braking barrier [m/s^2]

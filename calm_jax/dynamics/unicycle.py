@@ -39,10 +39,10 @@ from calm_jax.dynamics.noise import bounded_noise
 class Unicycle:
     """See the module doc and :class:`calm_jax.dynamics.Dynamics`."""
 
-    lookahead: float = 0.03
+    lookahead: float = 0.01
     barrier: str = "lookahead"
     v_min_ratio: float = -0.5
-    turn_ratio: float = 10.0
+    turn_ratio: float = 30.0
     heading_error: float = 0.05
     state_dim: int = 3
     input_dim: int = 2
