@@ -182,18 +182,39 @@ def build_tables(key, world: World, cell: float = 0.5, n_pairs: int = 64, *,
     per (grid, K, n_pairs) shape, reused across worlds.
     """
     nx, ny = grid_shape(world, cell)
-    return build_tables_on_grid(key, world, jnp.asarray(cell, world.lo.dtype), nx=nx, ny=ny,
-                                n_pairs=n_pairs, n_global_pairs=n_global_pairs,
-                                certified=certified, dyn=dyn)
+    return _jitted_tables_on_grid()(key, world, jnp.asarray(cell, world.lo.dtype), nx=nx, ny=ny,
+                                    n_pairs=n_pairs, n_global_pairs=n_global_pairs,
+                                    certified=certified, dyn=dyn)
 
 
-@functools.partial(jax.jit, static_argnames=("nx", "ny", "n_pairs", "n_global_pairs",
-                                             "certified", "dyn"))
+@functools.cache
+def table_compiler_options() -> dict:
+    """XLA options for a program that builds tables: no YNNPACK library fusions (XLA:CPU).
+    With them the rank sort's one-hot sum (:func:`_sort_rows`) is a YNNPACK reduction of its
+    (..., N, N) select, written out in full first; without, XLA fuses the select into the
+    sum. The tables are the same bits either way (each sum has one nonzero term). {} for an
+    XLA that has no such option."""
+    options = {"xla_cpu_experimental_ynn_fusion_type": ""}
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=options).lower(jnp.zeros(())).compile()
+    except jax.errors.JaxRuntimeError:
+        return {}
+    return options
+
+
+@functools.cache
+def _jitted_tables_on_grid():
+    return jax.jit(build_tables_on_grid, compiler_options=table_compiler_options(),
+                   static_argnames=("nx", "ny", "n_pairs", "n_global_pairs", "certified",
+                                    "dyn"))
+
+
 def build_tables_on_grid(key, world: World, cell, *, nx: int, ny: int, n_pairs: int,
                          n_global_pairs: int, certified: bool,
                          dyn: Dynamics = SINGLE_INTEGRATOR) -> LipschitzTables:
-    """:func:`build_tables` on a given (nx, ny) grid from world.lo; traceable, so it vmaps
-    over stacked worlds that share the grid shape."""
+    """:func:`build_tables` on a given (nx, ny) grid from world.lo, unjitted: it vmaps over
+    stacked worlds that share the grid shape (jit the caller with
+    :func:`table_compiler_options`)."""
     kg, kp = jax.random.split(key)
     ix, iy = jnp.meshgrid(jnp.arange(nx), jnp.arange(ny), indexing="ij")
     cell_index = jnp.stack([ix, iy], -1).astype(world.lo.dtype)

@@ -51,7 +51,12 @@ from calm_jax.core.constants import ROBOT_NAMES
 from calm_jax.dynamics import SINGLE_INTEGRATOR, Dynamics
 from calm_jax.io import plots
 from calm_jax.io.files import RUNS_FILE, SUMMARY_FILE, write_atomic, write_json
-from calm_jax.model.lipschitz import LipschitzTables, build_tables
+from calm_jax.model.lipschitz import (
+    LipschitzTables,
+    build_tables_on_grid,
+    grid_shape,
+    table_compiler_options,
+)
 from calm_jax.run import report, runtime, stats
 from calm_jax.run.engine import Engine, compile_count
 from calm_jax.run.runtime import peak_rss_mib
@@ -92,16 +97,19 @@ def study_runs(sc: schema.StudyConf) -> list[Run]:
 def _table_builder(lo: tuple, hi: tuple, dtype: str, cell: float, n_pairs: int,
                    certified: bool, n_global_pairs: int, batch: int, dyn: Dynamics):
     """jit(lax.map(build_tables)) over stacked worlds sharing the workspace lo..hi (static:
-    build_tables sizes its grid from them on the host)."""
+    the grid is sized from them on the host), compiled with the table build's options."""
     lo_a, hi_a = np.asarray(lo, dtype), np.asarray(hi, dtype)
 
     def one(args):
         key, world = args
         world = dataclasses.replace(world, lo=lo_a, hi=hi_a)
-        return build_tables(key, world, cell, n_pairs, n_global_pairs=n_global_pairs,
-                            certified=certified, dyn=dyn)
+        nx, ny = grid_shape(world, cell)
+        return build_tables_on_grid(key, world, np.asarray(cell, dtype), nx=nx, ny=ny,
+                                    n_pairs=n_pairs, n_global_pairs=n_global_pairs,
+                                    certified=certified, dyn=dyn)
 
-    return jax.jit(lambda keys, worlds: jax.lax.map(one, (keys, worlds), batch_size=batch))
+    return jax.jit(lambda keys, worlds: jax.lax.map(one, (keys, worlds), batch_size=batch),
+                   compiler_options=table_compiler_options())
 
 
 def build_tables_batched(table_seeds, worlds: World, cell: float, n_pairs: int, *,
