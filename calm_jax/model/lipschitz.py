@@ -192,8 +192,10 @@ def table_compiler_options() -> dict:
     """XLA options for a program that builds tables: no YNNPACK library fusions (XLA:CPU).
     With them the rank sort's one-hot sum (:func:`_sort_rows`) is a YNNPACK reduction of its
     (..., N, N) select, written out in full first; without, XLA fuses the select into the
-    sum. The tables are the same bits either way (each sum has one nonzero term). {} for an
-    XLA that has no such option."""
+    sum. The single integrator's tables are the same bits either way (each sum has one
+    nonzero term); the unicycle's and the double integrator's differ in the last bit in about
+    2 % of entries (XLA's own fusions round a few of their steps differently). {} for an XLA
+    that has no such option."""
     options = {"xla_cpu_experimental_ynn_fusion_type": ""}
     try:
         jax.jit(lambda x: x + 1, compiler_options=options).lower(jnp.zeros(())).compile()
