@@ -11,8 +11,8 @@ Two barriers (``barrier``), both relative degree 1 with L_f B = 0:
 * ``lookahead`` (default): B(x) = ||q - c|| - (r + d_robot / 2 + l), the barrier of q, its
   radius inflated by l: since ||p - q|| = l, B >= 0 gives ||p - c|| >= r + d_robot / 2.
   L_g B = R(theta)^T n has norm 1, so the filter steers too (within the turn box
-  |w| <= l turn_ratio v_max), at the price of l of clearance: l trades clearance for
-  steering.
+  |w| <= l turn_ratio v_max), at the price of l of clearance: l costs clearance, and the
+  turn box is the steering authority.
 * ``body``: B(x) = h(p), the body position's own circle barrier. L_g B = (n . e, 0) (n the
   obstacle's unit normal at p): u = 0 always satisfies B' >= -gamma B, so B is a valid CBF,
   and the heading error enters the margin only through b (|D_theta L_g B| <= 1), not a

@@ -122,7 +122,8 @@ larger ones use ``jnp.sort``."""
 
 
 def _sort_rows(s):
-    """Sort along the last axis, ascending: ``(..., N)`` -> ``(..., N)``."""
+    """Sort along the last axis, ascending: ``(..., N)`` -> ``(..., N)``. Jit its callers with
+    :func:`table_compiler_options`: XLA:CPU otherwise writes the (..., N, N) select out."""
     n = s.shape[-1]
     if n > RANK_SORT_MAX:
         return jnp.sort(s, axis=-1)
@@ -206,6 +207,7 @@ def table_compiler_options() -> dict:
 
 @functools.cache
 def _jitted_tables_on_grid():
+    """:func:`build_tables_on_grid` jitted once, with the table build's compiler options."""
     return jax.jit(build_tables_on_grid, compiler_options=table_compiler_options(),
                    static_argnames=("nx", "ny", "n_pairs", "n_global_pairs", "certified",
                                     "dyn"))

@@ -7,11 +7,12 @@ Runs are enumerated world-major (world i = seed ``study.world_seed + i`` of
 seeds_per_world + s``, shared by the robots: common random numbers), then robot; the first
 ``study.n`` of them run. Worlds are processed in chunks of ``study.chunk_worlds``: build the
 chunk's worlds (host, planner included) and their Lipschitz tables (one jitted ``lax.map`` of
-:func:`calm_jax.model.lipschitz.build_tables` over the stacked worlds, ``study.table_batch`` worlds
-per vmap), run all the chunk's runs as ONE call through :meth:`calm_jax.run.engine.Engine.run_batch`
-(every chunk has the same shapes, so it compiles once), keep the per-run metrics
+:func:`calm_jax.model.lipschitz.build_tables_on_grid` over the stacked worlds, compiled with
+:func:`~calm_jax.model.lipschitz.table_compiler_options`, ``study.table_batch`` worlds per vmap),
+run all the chunk's runs as ONE call through :meth:`calm_jax.run.engine.Engine.run_batch` (every
+chunk has the same shapes, so it compiles once), keep the per-run metrics
 (:func:`calm_jax.run.report.run_metrics`) and drop the tables. Memory is therefore bounded by one
-chunk: ``chunk_worlds * nx * ny * K * 3 * n_pairs`` floats of tables plus the rollout of
+chunk: ``chunk_worlds * nx * ny * S * n_pairs * K * 3J`` floats of tables plus the rollout of
 ``chunk_worlds * seeds_per_world * len(robots)`` runs.
 
 Each chunk is a shard (:mod:`calm_jax.run.shards`): with an output folder its rows are kept on
@@ -96,7 +97,7 @@ def study_runs(sc: schema.StudyConf) -> list[Run]:
 @functools.cache
 def _table_builder(lo: tuple, hi: tuple, dtype: str, cell: float, n_pairs: int,
                    certified: bool, n_global_pairs: int, batch: int, dyn: Dynamics):
-    """jit(lax.map(build_tables)) over stacked worlds sharing the workspace lo..hi (static:
+    """jit(lax.map(build_tables_on_grid)) over stacked worlds sharing the workspace lo..hi (static:
     the grid is sized from them on the host), compiled with the table build's options."""
     lo_a, hi_a = np.asarray(lo, dtype), np.asarray(hi, dtype)
 
