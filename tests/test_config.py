@@ -122,3 +122,21 @@ def test_bench_json_path_is_checked_before_any_work(capsys):
     with pytest.raises(SystemExit) as e:
         bench.main(["--json", "/proc/nope/bench.json", "--batches", "1"])
     assert e.value.code == 2 and "calm-jax-bench: cannot write" in capsys.readouterr().err
+
+
+def test_robot_parameter_defaults_agree_in_dataclass_schema_and_conf():
+    """Each robot parameter's default is written three times: the dynamics dataclass (the
+    library's), DynamicsConf (the schema's; None = the robot's own) and conf/dynamics/<robot>.yaml
+    (what Hydra users read). They must agree. (Cost: milliseconds, no compile.)"""
+    from omegaconf import OmegaConf
+
+    from calm_jax.dynamics import DYNAMICS, parameters
+
+    schema_defaults = {f.name: f.default for f in dataclasses.fields(schema.DynamicsConf)}
+    for name, cls in DYNAMICS.items():
+        conf = OmegaConf.load(f"{schema.CONF_DIR}/dynamics/{name}.yaml")
+        conf = conf.get("dynamics", conf)  # a file under `# @package _global_` nests its keys
+        library = {f.name: f.default for f in dataclasses.fields(cls)}
+        for p in parameters(name):
+            assert conf.get(p) == library[p], (name, p, conf.get(p), library[p])
+            assert schema_defaults[p] in (None, library[p]), (name, p, schema_defaults[p])

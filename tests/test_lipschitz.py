@@ -128,9 +128,9 @@ jnp.sort above) and the studies' N = 16; one compile each."""
 
 @functools.cache
 def _jitted_sort_rows():
-    from calm_jax.model.lipschitz import _sort_rows
+    from calm_jax.model.lipschitz import _sort_rows, table_compiler_options
 
-    return jax.jit(_sort_rows)
+    return jax.jit(_sort_rows, compiler_options=table_compiler_options())  # as the build runs it
 
 
 @settings(max_examples=30, deadline=None)
